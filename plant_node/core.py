@@ -1,0 +1,84 @@
+"""The plant side of one loop, without a bus: true plant, sequence buffer, fallbacks (§5).
+
+``PlantLoop`` is what a plant process runs per loop and what the in-process
+simulation calls directly, so both produce the same numbers.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from controller_node.fsclf import make_V
+from plant_node.buffer import Offer, SequenceBuffer
+from plant_node.models import PlantSim, compile_model
+from schemas.messages import (
+    ChannelEvent,
+    ChannelEventKind,
+    ControlSequence,
+    InputSource,
+    Measurement,
+    PlantState,
+    SolveStatus,
+)
+from schemas.scenario import LoopSpec
+
+NOISE_STREAM = 1  # rng stream id of plant noise (see plant_rng)
+
+
+def plant_rng(seed: int, loop_index: int) -> np.random.Generator:
+    """The seeded noise generator of one loop's plant, independent of other loops."""
+    return np.random.default_rng([seed, NOISE_STREAM, loop_index])
+
+
+class PlantLoop:
+    def __init__(self, loop: LoopSpec, *, seed: int) -> None:
+        self.loop = loop
+        self.sim = PlantSim(compile_model(loop.plant), loop.x0, plant_rng(seed, loop.index))
+        self.buffer = SequenceBuffer(loop.m, underrun=loop.underrun)
+        self.V = make_V(loop)
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.sim.x
+
+    def measurement(self, t: int, stamp_ns: int) -> Measurement:
+        return Measurement(loop=self.loop.index, t=t, stamp_ns=stamp_ns,
+                           x=tuple(float(v) for v in self.sim.x))
+
+    def apply(
+        self, t: int, deliveries: Sequence[ControlSequence], stamp_ns: int
+    ) -> tuple[PlantState, list[ChannelEvent]]:
+        """Take the sequences delivered at ``t``, apply ``u(t)``, step to ``x(t+1)``."""
+        events: list[ChannelEvent] = []
+        fresh = False
+        for seq in sorted(deliveries, key=lambda s: s.t_sent):
+            if self.buffer.offer(seq) is Offer.ACCEPTED:
+                fresh = True
+            else:
+                events.append(self._event(t, stamp_ns, ChannelEventKind.STALE_SEQUENCE,
+                                          f"sequence sent at t={seq.t_sent} is older than the "
+                                          f"buffered one (t={self.buffer.seq.t_sent})"))
+        u, source = self.buffer.input_at(t)
+        seq = self.buffer.seq
+        if source is InputSource.BUFFER and fresh and seq.t_sent == max(d.t_sent for d in deliveries):
+            source = InputSource.NEW_SEQUENCE
+        if source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD):
+            events.append(self._event(t, stamp_ns, ChannelEventKind.BUFFER_UNDERRUN,
+                                      f"no buffered input for t={t}, fallback {self.loop.underrun}"))
+        from_buffer = source in (InputSource.BUFFER, InputSource.NEW_SEQUENCE)
+        x = self.sim.x
+        state = PlantState(
+            loop=self.loop.index, t=t, stamp_ns=stamp_ns,
+            x=tuple(float(v) for v in x), u=tuple(float(v) for v in u),
+            v=float(self.V(x)), source=source,
+            seq_t0=seq.t0 if from_buffer else -1,
+            seq_status=seq.status if from_buffer else SolveStatus.UNSPECIFIED,
+        )
+        self.sim.step(u, t)
+        return state, events
+
+    def _event(self, t: int, stamp_ns: int, kind: ChannelEventKind, detail: str) -> ChannelEvent:
+        return ChannelEvent(t=t, stamp_ns=stamp_ns, loop=self.loop.index, kind=kind,
+                            delay_ticks=0, lateness_ns=0, detail=detail)
