@@ -1,0 +1,165 @@
+"""Algorithms 1, 2 and 3 of ../shared/spec/fsclf-mpc.md §4 as controller policies.
+
+One small step API, used identically by the in-process loop and the
+controller process: ``policy.on_grant(t, x) -> Decision``. A grant is a tick
+in which the loop's measurement ``x = x(t)`` reached the controller; the
+decision is either a time-stamped sequence "from tick ``t`` apply ``u``" or
+"grant unused" (Algorithm 1 inside a block).
+
+Blocks follow the schedule (§5): a block starts at the first grant at or
+after ``t_block + M``. Algorithm 2 solves OCP-2_h with ``h = M - (t - t_block)``
+inside a block and OCP-1 (= OCP-2_M) at block starts. Infeasible solves fall
+back to the not yet applied tail of the last accepted plan (``infeasible =
+"tail"``, the default) or to the soft-constrained problem (``"soft"``); when
+no tail is left, the soft problem is solved in either case. The status of
+every decision says which.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller_node.fsclf import make_V
+from controller_node.ocp import Ocp, OcpSolution
+from plant_node.models import compile_model
+from schemas.messages import SolveStatus
+from schemas.scenario import LoopSpec
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    t: int
+    u: np.ndarray | None  # (steps, m) to apply from tick t, None = grant unused
+    status: SolveStatus
+    solution: OcpSolution | None  # the solve behind it (None when unused)
+
+    @property
+    def unused(self) -> bool:
+        return self.u is None
+
+
+class Policy:
+    """Base: OCPs built once per horizon in the constructor, plan kept for tails."""
+
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
+        self.loop = loop
+        self.model = compile_model(loop.model)
+        self.V = make_V(loop)
+        self.solver = solver
+        self.t_block: int | None = None
+        self.v_ref = 0.0
+        self.plan_t0 = 0
+        self.plan: np.ndarray | None = None  # last accepted sequence (steps, m)
+        self._softs: dict[int, Ocp] = {}
+
+    def _ocp(self, H: int, *, contraction: bool, soft: bool = False, name: str) -> Ocp:
+        lp = self.loop
+        return Ocp(g=self.model.g, V=self.V, n=lp.n, m=lp.m, H=H, contraction=contraction,
+                   u_min=lp.u_min, u_max=lp.u_max, x_min=lp.x_min, x_max=lp.x_max,
+                   soft=soft, penalty=lp.soft_penalty, solver=self.solver, name=name)
+
+    def on_grant(self, t: int, x: np.ndarray) -> Decision:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _warm(self, t: int, H: int) -> np.ndarray | None:
+        """The not yet applied part of the last plan, padded with its last input to H steps."""
+        if self.plan is None:
+            return None
+        k = t - self.plan_t0
+        if k < 0 or k >= self.plan.shape[0]:
+            return None
+        tail = self.plan[k:]
+        if tail.shape[0] < H:
+            tail = np.vstack([tail, np.repeat(tail[-1:], H - tail.shape[0], axis=0)])
+        return tail[:H]
+
+    def _accept(self, t: int, sol: OcpSolution) -> Decision:
+        self.plan, self.plan_t0 = sol.u, t
+        return Decision(t=t, u=sol.u, status=sol.status, solution=sol)
+
+    def _soft(self, ocp: Ocp) -> Ocp:
+        """The soft-constrained twin of a contractive OCP, built on first need."""
+        if ocp.H not in self._softs:
+            self._softs[ocp.H] = self._ocp(ocp.H, contraction=True, soft=True,
+                                           name=f"{ocp.problem}-soft")
+        return self._softs[ocp.H]
+
+    def _contractive(self, t: int, x: np.ndarray, ocp: Ocp, warm) -> Decision:
+        bound = self.loop.c * self.v_ref
+        sol = ocp.solve(x, bound=bound, t=t, warm=warm)
+        if sol.ok:
+            return self._accept(t, sol)
+        tail = self._warm(t, 1) if self.loop.infeasible == "tail" else None
+        if tail is not None:
+            k = t - self.plan_t0
+            u = self.plan[k:]
+            return Decision(t=t, u=u, status=SolveStatus.INFEASIBLE_TAIL, solution=sol)
+        ssol = self._soft(ocp).solve(x, bound=bound, t=t, warm=warm)
+        if np.isfinite(ssol.u).all():
+            self.plan, self.plan_t0 = ssol.u, t
+            status = (SolveStatus.OPTIMAL if ssol.status == SolveStatus.OPTIMAL
+                      else SolveStatus.INFEASIBLE_SOFT)
+            return Decision(t=t, u=ssol.u, status=status, solution=ssol)
+        return Decision(t=t, u=np.zeros((1, self.loop.m)), status=SolveStatus.SOLVER_FAILED,
+                        solution=sol)
+
+    def _new_block(self, t: int, x: np.ndarray) -> bool:
+        if self.t_block is None or t >= self.t_block + self.loop.M:
+            self.t_block = t
+            self.v_ref = float(self.V(x))
+            return True
+        return False
+
+
+class Algorithm1(Policy):
+    """Contractive multi-step MPC: OCP-1 at block starts, the whole M-sequence sent."""
+
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
+        super().__init__(loop, solver=solver)
+        self.ocp1 = self._ocp(loop.M, contraction=True, name="OCP-1")
+
+    def on_grant(self, t: int, x: np.ndarray) -> Decision:
+        if not self._new_block(t, x):
+            return Decision(t=t, u=None, status=SolveStatus.UNSPECIFIED,
+                            solution=None)
+        return self._contractive(t, x, self.ocp1, None)
+
+
+class Algorithm2(Policy):
+    """Contractive updated multi-step MPC: OCP-2_h on every grant inside a block."""
+
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
+        super().__init__(loop, solver=solver)
+        M = loop.M
+        self.ocps = {h: self._ocp(h, contraction=True, name="OCP-1" if h == M else f"OCP-2_{h}")
+                     for h in range(1, M + 1)}
+
+    def on_grant(self, t: int, x: np.ndarray) -> Decision:
+        new = self._new_block(t, x)
+        h = self.loop.M - (t - self.t_block)
+        warm = None if new else self._warm(t, h)
+        return self._contractive(t, x, self.ocps[h], warm)
+
+
+class Algorithm3(Policy):
+    """Classic MPC: OCP-3 with horizon N on every grant, the whole horizon sent."""
+
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
+        super().__init__(loop, solver=solver)
+        self.ocp3 = self._ocp(loop.N, contraction=False, name="OCP-3")
+
+    def on_grant(self, t: int, x: np.ndarray) -> Decision:
+        sol = self.ocp3.solve(x, t=t, warm=self._warm(t, self.loop.N))
+        if sol.ok:
+            return self._accept(t, sol)
+        k = t - self.plan_t0
+        if self.plan is not None and 0 <= k < self.plan.shape[0]:
+            return Decision(t=t, u=self.plan[k:], status=SolveStatus.INFEASIBLE_TAIL, solution=sol)
+        return Decision(t=t, u=np.zeros((1, self.loop.m)), status=SolveStatus.SOLVER_FAILED,
+                        solution=sol)
+
+
+def make_policy(loop: LoopSpec, *, solver: str = "sqp") -> Policy:
+    return {1: Algorithm1, 2: Algorithm2, 3: Algorithm3}[loop.algorithm](loop, solver=solver)

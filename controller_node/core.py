@@ -1,0 +1,41 @@
+"""The controller side of one loop, without a bus: measurement in, reply out (§4, §5)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from controller_node.algorithms import Decision, make_policy
+from schemas.messages import (
+    ControllerReply,
+    ControlSequence,
+    Measurement,
+    ReplyKind,
+    SolverStats,
+)
+from schemas.scenario import LoopSpec
+
+
+class ControllerLoop:
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
+        self.loop = loop
+        self.policy = make_policy(loop, solver=solver)
+
+    def on_measurement(self, meas: Measurement, stamp_ns: int) -> ControllerReply:
+        d = self.policy.on_grant(meas.t, np.asarray(meas.x, dtype=float))
+        return reply_of(self.loop, d, stamp_ns)
+
+
+def reply_of(loop: LoopSpec, d: Decision, stamp_ns: int) -> ControllerReply:
+    stats = None
+    if d.solution is not None:
+        s = d.solution
+        stats = SolverStats(status=s.status, iterations=s.iterations,
+                            solve_time_ns=s.solve_time_ns, objective=s.cost, slack=s.slack,
+                            problem=s.problem, horizon=s.u.shape[0])
+    if d.unused:
+        return ControllerReply(loop=loop.index, t=d.t, stamp_ns=stamp_ns,
+                               kind=ReplyKind.UNUSED_GRANT, sequence=None, stats=None)
+    seq = ControlSequence(loop=loop.index, t_sent=d.t, t0=d.t, m=loop.m,
+                          u=tuple(float(v) for v in d.u.reshape(-1)), status=d.status)
+    return ControllerReply(loop=loop.index, t=d.t, stamp_ns=stamp_ns, kind=ReplyKind.SEQUENCE,
+                           sequence=seq, stats=stats)

@@ -1,0 +1,179 @@
+"""Finite-step control Lyapunov functions: V, certification, the Algorithm 3 bound.
+
+Implements ../shared/spec/fsclf-mpc.md §2 and the horizon bound of §4.
+Legend: ``A, B`` a linear model, ``P`` the matrix of ``V(x) = x' P x``,
+``c`` the decay rate of ``alpha(r) = c r``, ``M`` the block length,
+``C = [A^(M-1) B ... A B B]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import casadi as ca
+import numpy as np
+
+from plant_node.expr_casadi import compile_scalar
+from schemas.scenario import LoopSpec
+
+
+def make_V(loop: LoopSpec) -> ca.Function:
+    """``V(x)`` of a loop as a CasADi function: ``x' P x`` or the scenario's expression."""
+    if loop.P is not None:
+        x = ca.SX.sym("x", loop.n)
+        return ca.Function("V", [x], [ca.bilin(ca.DM(loop.P), x, x)], ["x"], ["V"])
+    return compile_scalar(loop.V, x_dim=loop.n, name="V")
+
+
+def contraction_ratio(A, B, P, M: int) -> float:
+    """Worst case over ``x0`` of ``min_u V(x(M)) / V(x0)`` (linear, unconstrained, spec §2).
+
+    The largest generalised eigenvalue of ``(A^M)' (P - P C (C'PC)^+ C' P) A^M``
+    against ``P``, computed with the Cholesky factor of ``P``.
+    """
+    A, B, P = (np.asarray(a, float) for a in (A, B, P))
+    AM = np.linalg.matrix_power(A, M)
+    C = np.hstack([np.linalg.matrix_power(A, M - 1 - i) @ B for i in range(M)])
+    G = C.T @ P @ C
+    Q = AM.T @ (P - P @ C @ np.linalg.pinv(G) @ C.T @ P) @ AM
+    Linv = np.linalg.inv(np.linalg.cholesky(P))
+    S = Linv @ Q @ Linv.T
+    return float(np.linalg.eigvalsh((S + S.T) / 2).max())
+
+
+def alg3_horizon_bound(M: int, d: float, c: float) -> float | None:
+    """Horizons ``N`` above this value make Algorithm 3 asymptotically stable (spec §4).
+
+    ``N > 2 + ln(gamma - 1) / (ln gamma - ln(gamma - 1))`` with
+    ``gamma = M d / (1 - c)``; None when ``gamma <= 1`` (the formula does not apply).
+    """
+    gamma = M * d / (1.0 - c)
+    if gamma <= 1.0:
+        return None
+    if gamma <= 2.0:
+        return 2.0  # ln(gamma - 1) <= 0: any N > 2 satisfies the bound
+    return 2.0 + math.log(gamma - 1.0) / (math.log(gamma) - math.log(gamma - 1.0))
+
+
+@dataclass
+class Certificate:
+    """Result for one loop; ``method`` says whether it is a proof or evidence."""
+
+    loop: str
+    method: str  # "exact" | "sampled"
+    smallest_M: int | None
+    ratios: dict[int, float] = field(default_factory=dict)  # exact: ratio per M
+    feasible_fraction: dict[int, float] = field(default_factory=dict)  # sampled
+    samples: int = 0
+    d: float | None = None  # transient bound V(x_i) <= d V(x_0) inside a block
+    alg3_N_bound: float | None = None
+    note: str = ""
+
+    def to_json(self) -> dict:
+        return {
+            "smallest_M": self.smallest_M,
+            "method": self.method,
+            "c": None,
+            "ratios": {str(k): v for k, v in self.ratios.items()},
+            "feasible_fraction": {str(k): v for k, v in self.feasible_fraction.items()},
+            "samples": self.samples,
+            "transient_d": self.d,
+            "alg3_horizon_bound": self.alg3_N_bound,
+            "note": self.note,
+        }
+
+
+def certify(loop: LoopSpec, *, max_M: int = 10, samples: int = 64, seed: int = 0) -> Certificate:
+    """Smallest ``M <= max_M`` for which the loop's ``V`` is an ``M``-step fs-CLF with rate c."""
+    if exact_applies(loop):
+        cert = Certificate(loop=loop.name, method="exact", smallest_M=None)
+        for M in range(1, max_M + 1):
+            cert.ratios[M] = contraction_ratio(loop.model.A, loop.model.B, loop.P, M)
+            if cert.ratios[M] <= loop.c + 1e-12:
+                cert.smallest_M = M
+                break
+        cert.note = "generalised eigenvalue formula of spec §2 (proof)"
+    else:
+        cert = _certify_sampled(loop, max_M=max_M, samples=samples, seed=seed)
+    if cert.smallest_M is not None:
+        cert.d = _transient_d(loop, cert.smallest_M, samples=min(samples, 32), seed=seed)
+        cert.alg3_N_bound = alg3_horizon_bound(cert.smallest_M, cert.d, loop.c)
+    return cert
+
+
+def exact_applies(loop: LoopSpec) -> bool:
+    """The eigenvalue formula is a proof only for linear, unconstrained, quadratic loops."""
+    return (loop.model.is_linear and loop.P is not None
+            and not loop.has_input_bounds and not loop.has_state_bounds)
+
+
+def is_fsclf(loop: LoopSpec, M: int, *, samples: int = 64, seed: int = 0) -> bool:
+    """Whether the loop's ``V`` is an ``M``-step fs-CLF with its rate ``c`` (exact or sampled)."""
+    if exact_applies(loop):
+        return contraction_ratio(loop.model.A, loop.model.B, loop.P, M) <= loop.c + 1e-12
+    return _sampled_fraction(loop, M, samples=samples, seed=seed) == 1.0
+
+
+def _sampled_fraction(loop: LoopSpec, M: int, *, samples: int, seed: int) -> float:
+    xs = level_set_samples(loop, samples, np.random.default_rng(seed))
+    ocp = _block_ocp(loop, M)
+    V = make_V(loop)
+    return sum(ocp.solve(x, bound=loop.c * float(V(x))).ok for x in xs) / samples
+
+
+def level_set_samples(loop: LoopSpec, count: int, rng: np.random.Generator) -> np.ndarray:
+    """States on the level set ``V(x) = 1`` (quadratic V) or random directions scaled to it."""
+    z = rng.normal(size=(count, loop.n))
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    if loop.P is not None:
+        Linv = np.linalg.inv(np.linalg.cholesky(np.asarray(loop.P, float)))
+        return z @ Linv  # x = L^-T z  =>  x' P x = |z|^2 = 1
+    V = make_V(loop)
+    out = []
+    for d in z:  # bisection on the scale so that V(s d) = 1
+        lo, hi = 0.0, 1.0
+        while float(V(hi * d)) < 1.0 and hi < 1e6:
+            hi *= 2.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if float(V(mid * d)) < 1.0 else (lo, mid)
+        out.append(hi * d)
+    return np.array(out)
+
+
+def _block_ocp(loop: LoopSpec, M: int):
+    from controller_node.ocp import Ocp
+    from plant_node.models import compile_model
+
+    model = compile_model(loop.model)
+    return Ocp(g=model.g, V=make_V(loop), n=loop.n, m=loop.m, H=M, contraction=True,
+               u_min=loop.u_min, u_max=loop.u_max, x_min=loop.x_min, x_max=loop.x_max,
+               name="OCP-1")
+
+
+def _certify_sampled(loop: LoopSpec, *, max_M: int, samples: int, seed: int) -> Certificate:
+    cert = Certificate(loop=loop.name, method="sampled", smallest_M=None, samples=samples)
+    for M in range(1, max_M + 1):
+        cert.feasible_fraction[M] = _sampled_fraction(loop, M, samples=samples, seed=seed)
+        if cert.feasible_fraction[M] == 1.0:
+            cert.smallest_M = M
+            break
+    cert.note = (f"OCP-1 feasible from all {samples} sampled states on V(x)=1 "
+                 "(evidence, not proof)" if cert.smallest_M else
+                 f"no M <= {max_M} feasible from all {samples} sampled states")
+    return cert
+
+
+def _transient_d(loop: LoopSpec, M: int, *, samples: int, seed: int) -> float:
+    """Sampled ``max V(x_i) / V(x_0)`` along OCP-1 solutions from the level set."""
+    rng = np.random.default_rng(seed + 1)
+    ocp = _block_ocp(loop, M)
+    V = make_V(loop)
+    worst = 1.0
+    for x in level_set_samples(loop, samples, rng):
+        v0 = float(V(x))
+        sol = ocp.solve(x, bound=loop.c * v0)
+        if sol.ok:
+            worst = max(worst, max(float(V(xi)) for xi in sol.x[:M]) / v0)
+    return worst

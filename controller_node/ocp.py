@@ -1,0 +1,263 @@
+"""The optimal control problems OCP-1, OCP-2_h and OCP-3 of ../shared/spec/fsclf-mpc.md §3.
+
+Legend: ``n`` states, ``m`` inputs, ``H`` the horizon of one problem (``M`` for
+OCP-1, ``h`` for OCP-2_h, ``N`` for OCP-3), ``xi`` the measured state,
+``bound = alpha(V_ref) = c V_ref`` the right-hand side of the contraction
+constraint, ``t`` the tick of ``xi`` (time-varying nominal models see
+``t + i`` at step ``i``).
+
+Formulation: single shooting over the nominal model, one CasADi NLP per
+horizon built once in the constructor and solved many times with parameters
+``p = [xi, bound, t]`` and warm starts. Input boxes are variable bounds;
+state boxes are constraints on the predicted ``x_1 .. x_H``.
+
+The last input: ``u_{H-1}`` does not appear in the spec's cost, so its
+minimiser is not unique. We add ``TERMINAL_WEIGHT * V(x_H)`` to the cost:
+the minimiser becomes unique, ``u_{H-1} = argmin_u V(g(x_{H-1}, u))`` exactly
+(the only cost term that depends on it), and the principle of optimality that
+makes nominal Algorithms 1 and 2 coincide still holds (the tail of an OCP-1
+solution solves OCP-2_h with the same terminal weight). ``tests/test_ocp.py``
+pins this choice.
+
+Solvers: ``sqpmethod`` with the ``qrqp`` QP solver (fast, warm-startable) is
+the default. A cold start first solves the problem without the contraction
+constraint (one QP step for a quadratic V), because SQP's line search from
+``u = 0`` of an open-loop unstable plant drives the multiplier of the badly
+violated contraction constraint to 1e10 and stalls. When SQP does not report
+success, the same problem is re-solved with IPOPT, whose infeasibility
+detection is reliable; only then is a solve declared infeasible.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from schemas.errors import SolverError
+from schemas.messages import SolveStatus
+
+TERMINAL_WEIGHT = 1e-3
+FEAS_TOL = 1e-7  # constraint violation accepted as feasible
+
+_SQP_OPTS = {
+    "qpsol": "qrqp",
+    "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
+    "convexify_strategy": "regularize",
+    "max_iter": 100,
+    "tol_pr": 1e-8,
+    "tol_du": 1e-8,
+    "print_header": False,
+    "print_iteration": False,
+    "print_status": False,
+    "print_time": False,
+    "error_on_fail": False,
+}
+_STALLED = "Search_Direction_Becomes_Too_Small"
+_IPOPT_OPTS = {
+    "print_time": False,
+    "error_on_fail": False,
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "ipopt.tol": 1e-10,
+    "ipopt.max_iter": 500,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class OcpSolution:
+    """Result of one solve; shapes are fixed: ``u`` is (H, m), ``x`` is (H+1, n)."""
+
+    u: np.ndarray
+    x: np.ndarray
+    cost: float
+    status: SolveStatus
+    iterations: int
+    solve_time_ns: int
+    slack: float  # bound - V(x_H); >= 0 when the contraction holds (inf for OCP-3)
+    problem: str
+    solver: str
+
+    @property
+    def ok(self) -> bool:
+        return self.status == SolveStatus.OPTIMAL
+
+
+class Ocp:
+    """One horizon's problem, built once; ``solve`` many times.
+
+    ``contraction``: OCP-1 / OCP-2_h (True) or OCP-3 (False). ``soft``: the
+    contraction constraint gets a slack ``s >= 0`` with cost ``penalty * s``.
+    ``solver``: "sqp" (default, IPOPT fallback) or "ipopt" (reference).
+    """
+
+    def __init__(
+        self,
+        *,
+        g: ca.Function,
+        V: ca.Function,
+        n: int,
+        m: int,
+        H: int,
+        contraction: bool,
+        u_min=None,
+        u_max=None,
+        x_min=None,
+        x_max=None,
+        soft: bool = False,
+        penalty: float = 1e4,
+        solver: str = "sqp",
+        name: str | None = None,
+    ) -> None:
+        if H < 1:
+            raise SolverError(f"horizon must be >= 1, got {H}")
+        if solver not in ("sqp", "ipopt"):
+            raise SolverError(f"unknown solver {solver!r} (use 'sqp' or 'ipopt')")
+        self.n, self.m, self.H = n, m, H
+        self.contraction, self.soft = contraction, soft and contraction
+        self.problem = name or (f"OCP-2_{H}" if contraction else "OCP-3")
+        self.solver_name = solver
+        inf = math.inf
+        u_min = np.full(m, -inf) if u_min is None else np.asarray(u_min, float)
+        u_max = np.full(m, inf) if u_max is None else np.asarray(u_max, float)
+        x_min = np.full(n, -inf) if x_min is None else np.asarray(x_min, float)
+        x_max = np.full(n, inf) if x_max is None else np.asarray(x_max, float)
+        self.state_bounds = bool(np.isfinite(x_min).any() or np.isfinite(x_max).any())
+
+        sym = ca.SX if _is_sx(g) and _is_sx(V) else ca.MX
+        U = sym.sym("u", m, H)
+        p = sym.sym("p", n + 2)  # [xi, bound, t]
+        xi, bound, t0 = p[:n], p[n], p[n + 1]
+        xs = [xi]
+        cost = 0
+        for i in range(H):
+            cost += V(xs[-1])
+            xs.append(g(xs[-1], U[:, i], t0 + i))
+        vH = V(xs[-1])
+        cost += TERMINAL_WEIGHT * vH
+        traj_cost = cost
+        w = [ca.vec(U)]
+        lbw = [np.tile(u_min, H)]
+        ubw = [np.tile(u_max, H)]
+        g_con, lbg, ubg = [], [], []
+        if self.state_bounds:
+            g_con.append(ca.vertcat(*xs[1:]))
+            lbg.append(np.tile(x_min, H))
+            ubg.append(np.tile(x_max, H))
+        if self.contraction:
+            if self.soft:
+                s = sym.sym("s")
+                w.append(s)
+                lbw.append([0.0])
+                ubw.append([inf])
+                cost += penalty * s
+                g_con.append(vH - bound - s)
+            else:
+                g_con.append(vH - bound)
+            lbg.append([-inf])
+            ubg.append([0.0])
+        self._n_w = sum(np.size(b) for b in lbw)
+        self._lbw, self._ubw = np.concatenate(lbw), np.concatenate(ubw)
+        self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
+        self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
+        self._ubg_relaxed = self._ubg.copy()
+        if self.contraction:
+            self._ubg_relaxed[-1] = inf
+        nlp = {"x": ca.vertcat(*w), "p": p, "f": cost,
+               "g": ca.vertcat(*g_con) if g_con else sym(0, 1)}
+        tag = "".join(c if c.isalnum() else "_" for c in self.problem)
+        self._ipopt = ca.nlpsol(f"{tag}_ipopt", "ipopt", nlp, _IPOPT_OPTS)
+        self._sqp = ca.nlpsol(f"{tag}_sqp", "sqpmethod", nlp, _SQP_OPTS) if solver == "sqp" else None
+        self._traj = ca.Function(f"{tag}_traj", [ca.vec(U), p],
+                                 [ca.horzcat(*xs).T, vH, traj_cost], ["u", "p"], ["x", "vH", "cost"])
+
+    def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
+        """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
+
+        ``warm``: an initial guess for ``u`` (H, m) or None for a cold start.
+        """
+        p = np.concatenate([np.asarray(xi, float).reshape(-1), [bound, float(t)]])
+        t_start = time.perf_counter_ns()
+        iters = 0
+        w0 = self._initial(warm)
+        used = "sqp"
+        if self._sqp is not None:
+            if warm is None and self.contraction:
+                r = self._sqp(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw,
+                              lbg=self._lbg, ubg=self._ubg_relaxed)
+                iters += int(self._sqp.stats().get("iter_count", 0))
+                w0 = r["x"]
+            r = self._sqp(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
+            st = self._sqp.stats()
+            iters += int(st.get("iter_count", 0))
+            # SQP often stalls *at* the optimum short of tol_du ("search direction too small");
+            # such a point is accepted only if it passes the primal feasibility check below.
+            success = bool(st["success"]) or st["return_status"] == _STALLED
+        else:
+            success = False
+        if success and not self._point_ok(r, p, bound):
+            success = False
+        if not success:
+            used = "ipopt" if self._sqp is None else "sqp+ipopt"
+            r = self._ipopt(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
+            st = self._ipopt.stats()
+            iters += int(st.get("iter_count", 0))
+            success = bool(st["success"])
+        elapsed = time.perf_counter_ns() - t_start
+        wopt = np.asarray(r["x"], float).reshape(-1)
+        # interior-point solvers may leave bounds by their relaxation (1e-8): clip to the box
+        nu = self.m * self.H
+        u = np.clip(wopt[:nu], self._lbw[:nu], self._ubw[:nu]).reshape(self.H, self.m)
+        x, vH, cost = self._traj(u.reshape(-1), p)
+        x = np.asarray(x, float)
+        vH = float(vH)
+        slack = bound - vH if self.contraction else math.inf
+        feasible = self._feasible(x, u, slack, bound)
+        if success and feasible:
+            status = SolveStatus.INFEASIBLE_SOFT if self.soft and slack < -FEAS_TOL else (
+                SolveStatus.OPTIMAL)
+        elif self.soft and np.isfinite(u).all() and self._feasible(x, u, math.inf, bound):
+            status = SolveStatus.INFEASIBLE_SOFT
+        else:
+            status = SolveStatus.INFEASIBLE_TAIL if self.contraction else SolveStatus.SOLVER_FAILED
+        return OcpSolution(u=u, x=x, cost=float(cost), status=status, iterations=iters,
+                           solve_time_ns=elapsed, slack=slack, problem=self.problem, solver=used)
+
+    def _point_ok(self, r, p: np.ndarray, bound: float) -> bool:
+        u = np.asarray(r["x"], float).reshape(-1)[: self.m * self.H].reshape(self.H, self.m)
+        x, vH, _ = self._traj(u.reshape(-1), p)
+        slack = bound - float(vH) if self.contraction and not self.soft else math.inf
+        return self._feasible(np.asarray(x, float), u, slack, bound)
+
+    def _initial(self, warm) -> np.ndarray:
+        w0 = np.zeros(self._n_w)
+        if warm is not None:
+            uw = np.asarray(warm, float).reshape(-1)
+            k = min(uw.size, self.m * self.H)
+            w0[:k] = uw[:k]
+        return np.clip(w0, self._lbw, self._ubw)
+
+    def _feasible(self, x: np.ndarray, u: np.ndarray, slack: float, bound: float) -> bool:
+        if not (np.isfinite(x).all() and np.isfinite(u).all()):
+            return False
+        tol = FEAS_TOL * max(1.0, abs(bound) if math.isfinite(bound) else 1.0)
+        if self.contraction and slack < -tol:
+            return False
+        lo = self._lbw[: u.size].reshape(u.shape)
+        hi = self._ubw[: u.size].reshape(u.shape)
+        box_tol = FEAS_TOL * np.maximum(1.0, np.abs(u))
+        return bool(((u >= lo - box_tol) & (u <= hi + box_tol)).all()) and (
+            not self.state_bounds or self._states_ok(x))
+
+    def _states_ok(self, x: np.ndarray) -> bool:
+        lo = self._lbg[: self.n * self.H].reshape(self.H, self.n)
+        hi = self._ubg[: self.n * self.H].reshape(self.H, self.n)
+        tol = FEAS_TOL * np.maximum(1.0, np.abs(x[1:]))
+        return bool(((x[1:] >= lo - tol) & (x[1:] <= hi + tol)).all())
+
+
+def _is_sx(f: ca.Function) -> bool:
+    return f.is_a("SXFunction")

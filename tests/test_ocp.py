@@ -1,0 +1,185 @@
+"""OCP solutions against independent oracles (spec §3) and the fs-CLF certificate (§2)."""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from controller_node.fsclf import certify, contraction_ratio, is_fsclf, make_V
+from controller_node.ocp import TERMINAL_WEIGHT, Ocp
+from plant_node.models import compile_model
+from schemas import scenario as sc
+from schemas.messages import SolveStatus
+
+A = np.array(sc.REFERENCE_A)
+B = np.array(sc.REFERENCE_B)
+P = np.array([[1.0, 0.0, 0.25], [0.0, 1.0, 0.25], [0.25, 0.25, 1.0]])
+X0 = np.array([-1.0, 1.0, 1.0])
+
+
+def loop_spec(**kw) -> sc.LoopSpec:
+    text = f"""
+[[loops]]
+name = "a"
+model = "reference"
+x0 = [-1.0, 1.0, 1.0]
+P = {P.tolist()}
+c = {kw.pop("c", 0.9)}
+algorithm = 1
+M = {kw.pop("M", 3)}
+""" + "".join(f"{k} = {v}\n" for k, v in kw.items())
+    return sc.loads(text).loops[0]
+
+
+def make_ocp(H, *, contraction, solver="sqp", **kw):
+    model = compile_model(loop_spec().model)
+    x = ca.SX.sym("x", 3)
+    V = ca.Function("V", [x], [ca.bilin(ca.DM(P), x, x)])
+    return Ocp(g=model.g, V=V, n=3, m=1, H=H, contraction=contraction, solver=solver, **kw)
+
+
+def least_squares(xi, H):
+    """Closed-form minimiser of sum_{i<H} V(x_i) + w V(x_H) for the linear model."""
+    Phi = np.vstack([np.linalg.matrix_power(A, i) for i in range(1, H + 1)])
+    Gam = np.zeros((3 * H, H))
+    for i in range(1, H + 1):
+        for j in range(i):
+            Gam[3 * (i - 1):3 * i, j] = (np.linalg.matrix_power(A, i - 1 - j) @ B).ravel()
+    W = np.kron(np.diag([1.0] * (H - 1) + [TERMINAL_WEIGHT]), P)
+    return -np.linalg.solve(Gam.T @ W @ Gam, Gam.T @ W @ Phi @ xi)
+
+
+@pytest.mark.parametrize("H", [1, 3, 6])
+@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
+def test_unconstrained_ocp3_matches_least_squares(H, solver):
+    sol = make_ocp(H, contraction=False, solver=solver).solve(X0)
+    assert sol.status == SolveStatus.OPTIMAL
+    np.testing.assert_allclose(sol.u.ravel(), least_squares(X0, H), rtol=1e-6, atol=1e-7)
+
+
+def test_ocp1_with_inactive_contraction_matches_least_squares():
+    # From X0 the unconstrained optimum already contracts: the constraint is inactive.
+    sol = make_ocp(6, contraction=True).solve(X0, bound=0.9 * X0 @ P @ X0)
+    assert sol.status == SolveStatus.OPTIMAL and sol.slack > 0.1
+    np.testing.assert_allclose(sol.u.ravel(), least_squares(X0, 6), rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("bound_factor", [0.9, 0.2, 0.01])
+def test_last_input_is_the_argmin_of_V_at_the_block_end(bound_factor):
+    """The documented choice: u_{M-1} = argmin_u V(A x_{M-1} + B u), active constraint or not."""
+    ocp = make_ocp(3, contraction=True)
+    sol = ocp.solve(X0, bound=bound_factor * X0 @ P @ X0)
+    assert sol.status == SolveStatus.OPTIMAL
+    x_last = sol.x[-2]
+    u_star = -np.linalg.solve(B.T @ P @ B, B.T @ P @ A @ x_last)
+    np.testing.assert_allclose(sol.u[-1], u_star, rtol=1e-6, atol=1e-7)
+    v_end = sol.x[-1] @ P @ sol.x[-1]
+    assert v_end <= bound_factor * X0 @ P @ X0 + 1e-7
+
+
+def test_sqp_and_ipopt_agree_with_active_contraction():
+    bound = 0.05 * X0 @ P @ X0
+    a = make_ocp(3, contraction=True).solve(X0, bound=bound)
+    b = make_ocp(3, contraction=True, solver="ipopt").solve(X0, bound=bound)
+    assert a.ok and b.ok and a.slack < 1e-6  # active
+    np.testing.assert_allclose(a.u, b.u, rtol=1e-5, atol=1e-6)
+
+
+def test_infeasible_contraction_is_a_status_not_an_exception():
+    # Two steps cannot reach V = 0 from a generic state of a 3-state plant.
+    sol = make_ocp(2, contraction=True).solve(X0, bound=0.0)
+    assert sol.status == SolveStatus.INFEASIBLE_TAIL
+    assert sol.slack < 0
+
+
+def test_soft_contraction_reports_violation():
+    sol = make_ocp(2, contraction=True, soft=True, penalty=1e3).solve(X0, bound=0.0)
+    assert sol.status == SolveStatus.INFEASIBLE_SOFT and np.isfinite(sol.u).all()
+
+
+def test_input_box_respected():
+    sol = make_ocp(6, contraction=False, u_min=[-0.5], u_max=[0.5]).solve(X0)
+    assert sol.ok and np.all(np.abs(sol.u) <= 0.5 + 1e-9)
+    assert np.isclose(np.abs(sol.u).max(), 0.5)  # the unconstrained optimum had |u0| ~ 4
+
+
+def test_state_box_respected():
+    free = make_ocp(6, contraction=False).solve(X0)
+    assert free.x[1:, 2].min() < -2.4  # the unconstrained optimum leaves the box below
+    box = make_ocp(6, contraction=False, x_min=[-5.0, -5.0, -2.0], x_max=[5.0] * 3)
+    sol = box.solve(X0)
+    assert sol.ok and sol.x[1:, 2].min() >= -2.0 - 1e-6
+    assert sol.cost > free.cost
+
+
+def test_infeasible_state_box_is_reported():
+    # x1(2) = x1(0) + 2 x2(0) + x3(0) = 2 whatever u does: x1 <= 1.5 is infeasible.
+    sol = make_ocp(6, contraction=False, x_max=[1.5, 5.0, 5.0]).solve(X0)
+    assert sol.status == SolveStatus.SOLVER_FAILED
+
+
+# ----------------------------------------------------------------------------- certification
+
+
+def test_ratio_formula_against_brute_force_minimisation():
+    """The eigenvalue formula vs an independent oracle: min over u by least squares per x0."""
+    rng = np.random.default_rng(0)
+    for M in (1, 2, 3):
+        C = np.hstack([np.linalg.matrix_power(A, M - 1 - i) @ B for i in range(M)])
+        AM = np.linalg.matrix_power(A, M)
+        L = np.linalg.cholesky(P)
+        worst = 0.0
+        for _ in range(4000):
+            x0 = rng.normal(size=3)
+            # min_u |L'(AM x0 + C u)|^2 by lstsq
+            u = np.linalg.lstsq(L.T @ C, -L.T @ AM @ x0, rcond=None)[0]
+            xM = AM @ x0 + C @ u
+            worst = max(worst, (xM @ P @ xM) / (x0 @ P @ x0))
+        ratio = contraction_ratio(A, B, P, M)
+        assert worst <= ratio + 1e-9
+        assert worst >= 0.97 * ratio - 1e-12  # sampling approaches the worst case
+
+
+def test_reference_example_smallest_M_is_3():
+    cert = certify(loop_spec(c=0.9))
+    assert cert.method == "exact" and cert.smallest_M == 3
+    assert cert.ratios[1] > 0.9 and cert.ratios[2] > 0.9 and cert.ratios[3] <= 0.9
+
+
+def test_exact_certificate_agrees_with_sampled_ocp1_feasibility():
+    """Certified M: OCP-1 feasible from every sampled state; rejected M: some state infeasible."""
+    exact = loop_spec(c=0.9)
+    boxed = loop_spec(c=0.9, u_min=[-1e6], u_max=[1e6])  # huge box: sampled path, same answer
+    sampled = certify(boxed, samples=48)
+    assert sampled.method == "sampled"
+    assert sampled.smallest_M == certify(exact).smallest_M == 3
+    assert sampled.feasible_fraction[1] < 1.0 and sampled.feasible_fraction[2] < 1.0
+    assert is_fsclf(exact, 3) and not is_fsclf(exact, 2)
+
+
+def test_alg3_bound_reported():
+    cert = certify(loop_spec(c=0.9))
+    assert cert.d is not None and cert.d >= 1.0
+    gamma = cert.smallest_M * cert.d / (1 - 0.9)
+    want = 2 + math.log(gamma - 1) / (math.log(gamma) - math.log(gamma - 1))
+    assert cert.alg3_N_bound == pytest.approx(want)
+
+
+def test_make_V_expression_equals_matrix():
+    lp = loop_spec()
+    text = "x0^2 + x1^2 + x2^2 + 0.5*x0*x2 + 0.5*x1*x2"
+    lv = sc.loads(f"""
+[[loops]]
+name = "a"
+model = "reference"
+x0 = [-1.0, 1.0, 1.0]
+V = "{text}"
+c = 0.9
+algorithm = 1
+M = 3
+""").loops[0]
+    x = np.array([0.3, -1.2, 2.0])
+    assert float(make_V(lv)(x)) == pytest.approx(float(make_V(lp)(x)))
