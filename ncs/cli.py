@@ -20,6 +20,10 @@ log = logging.getLogger("ncs")
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
+# Sub-commands that live in their own module: each has ``register(subparsers)`` which adds
+# its parser with ``set_defaults(func=...)``; ``func(args) -> int``.
+COMMAND_MODULES: tuple[str, ...] = ()
+
 
 def _positive_int(text: str) -> int:
     try:
@@ -59,6 +63,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sampled states per M when no exact formula applies (64)")
     c.add_argument("--json", action="store_true", help="print a JSON object")
     c.set_defaults(func=cmd_certify)
+    import importlib
+
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
     return p
 
 
