@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/ncs simulate scenarios/paper.toml
+	$(BIN)/ncs run scenarios/paper.toml --out runs/paper.mcap
 
 test: $(STAMP)
 	$(BIN)/pytest

@@ -22,7 +22,7 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 # Sub-commands that live in their own module: each has ``register(subparsers)`` which adds
 # its parser with ``set_defaults(func=...)``; ``func(args) -> int``.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("ncs.launcher", "ncs.export")
 
 
 def _positive_int(text: str) -> int:
@@ -122,7 +122,7 @@ def _subset(scenario: sc.Scenario, loops: str | None) -> sc.Scenario:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from ncs.simulate import csv_header, csv_rows, simulate
+    from ncs.simulate import simulate
 
     scenario = _subset(load_scenario(args.scenario, args.loops), args.loops)
     T = args.ticks or scenario.run.ticks
@@ -142,7 +142,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         if writer is not None:
             writer.close()
     if args.csv:
-        write_csv(args.csv, scenario, [s for r in res.loops.values() for s in r.states])
+        write_csv(args.csv, {lp.index: lp.name for lp in scenario.loops},
+                  [s for r in res.loops.values() for s in r.states])
     if args.csv != "-":
         print(summary_text(res))
         if args.out:
@@ -150,13 +151,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def write_csv(dest: str, scenario: sc.Scenario, states) -> None:
+def write_csv(dest: str, names: dict[int, str], states) -> None:
+    """Rows sorted by loop index and tick; loops of smaller dimension leave cells empty."""
     from ncs.simulate import csv_header, csv_rows
 
-    n = max(lp.n for lp in scenario.loops)
-    m = max(lp.m for lp in scenario.loops)
-    names = {lp.index: lp.name for lp in scenario.loops}
     rows = sorted(states, key=lambda s: (s.loop, s.t))
+    n = max((len(s.x) for s in rows), default=0)
+    m = max((len(s.u) for s in rows), default=0)
     fh = sys.stdout if dest == "-" else open(dest, "w", newline="", encoding="utf-8")
     try:
         w = csv.writer(fh, lineterminator="\n")

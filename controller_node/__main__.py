@@ -1,0 +1,3 @@
+from controller_node.node import entry
+
+entry()

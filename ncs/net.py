@@ -1,0 +1,113 @@
+"""The one place that opens Zenoh sessions, and the network flags every process shares.
+
+Default: peer mode, listening on ``tcp/127.0.0.1:0`` (a free port) with
+multicast scouting off, so nothing leaves loopback and no router is needed.
+A run's processes connect to the launcher's endpoint; gossip scouting over
+that link introduces them to each other. ``--connect tcp/HOST:PORT
+--mode client`` joins a Zenoh router instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import socket
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from schemas.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = (LOOPBACK_ANY_PORT,)
+    mode: str = "peer"
+
+    def argv(self) -> list[str]:
+        """The same settings as command-line flags for a child process."""
+        out = ["--mode", self.mode]
+        for e in self.connect:
+            out += ["--connect", e]
+        for e in self.listen:
+            out += ["--listen", e]
+        return out
+
+
+def add_network_flags(p: argparse.ArgumentParser, *, node: bool = True) -> None:
+    """The flags every process takes: scenario, run id, loops and Zenoh endpoints."""
+    if node:
+        p.add_argument("--scenario", required=True, help="scenario TOML file")
+        p.add_argument("--run-id", required=True, help="run id: keys live under ncs/<run-id>/")
+        p.add_argument("--loops", help="comma-separated loop names this process hosts "
+                       "(default: all)")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help=f"Zenoh endpoint to listen on (default {LOOPBACK_ANY_PORT}; repeatable)")
+    p.add_argument("--mode", choices=("peer", "client"), default="peer",
+                   help="Zenoh session mode (client: through a router given by --connect)")
+    p.add_argument("--zenoh-config", metavar="JSON5",
+                   help="a Zenoh configuration file merged under these flags (TLS, auth, ACL)")
+
+
+def net_config(args: argparse.Namespace) -> NetConfig:
+    listen = tuple(args.listen) or ((LOOPBACK_ANY_PORT,) if args.mode == "peer" else ())
+    if args.mode == "client" and not args.connect:
+        raise ConfigError("--mode client needs --connect tcp/HOST:PORT of a Zenoh router")
+    for e in (*args.connect, *listen):
+        check_endpoint(e)
+    return NetConfig(connect=tuple(args.connect), listen=listen, mode=args.mode)
+
+
+def check_endpoint(endpoint: str) -> str:
+    proto, sep, rest = endpoint.partition("/")
+    if not sep or proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream") or not rest:
+        raise ConfigError(f"not a Zenoh endpoint: {endpoint!r} (expected e.g. tcp/127.0.0.1:7447)")
+    return endpoint
+
+
+def zenoh_config(net: NetConfig, *, config_file: str | None = None):
+    import zenoh
+
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(net.mode))
+    conf.insert_json5("connect/endpoints", json.dumps(list(net.connect)))
+    if net.mode != "client":
+        conf.insert_json5("listen/endpoints", json.dumps(list(net.listen)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/delay", "0")
+    # retry lost connections quickly: a restarting router or a late peer is back in ~100 ms
+    conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 50, "period_max_ms": 500}))
+    return conf
+
+
+def open_session(net: NetConfig, *, config_file: str | None = None):
+    """Open a Zenoh session; use as a context manager so it is always closed."""
+    import zenoh
+
+    try:
+        return zenoh.open(zenoh_config(net, config_file=config_file))
+    except zenoh.ZError as exc:
+        raise ConfigError(f"cannot open a Zenoh session ({net}): {exc}") from exc
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def parse_loops(text: str | None, names: Sequence[str]) -> list[str]:
+    if not text:
+        return list(names)
+    chosen = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in chosen if n not in names]
+    if unknown:
+        raise ConfigError(f"--loops: unknown loop {unknown[0]!r} (loops: {', '.join(names)})")
+    return chosen

@@ -1,0 +1,155 @@
+"""What every process of a run shares: session, counted publishers, inbox, status, signals.
+
+A node's work happens on its main thread: Zenoh callbacks only decode and
+queue (``Node.inbox``), so a node's logic runs in one thread, in arrival
+order, and an exception in it ends the node with a clear message instead of
+dying silently in a Zenoh thread. Every message a node publishes is counted
+per key; the final ``NodeStatus`` carries the counts so that the recorder can
+prove nothing was lost.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import signal
+import threading
+import time
+from collections import Counter
+from typing import Any
+
+from ncs.net import NetConfig, open_session
+from schemas import keys
+from schemas.errors import ProtocolError
+from schemas.messages import ChannelEvent, ChannelEventKind, NodeState, NodeStatus, encode, decode
+
+log = logging.getLogger(__name__)
+
+
+class Stop(Exception):
+    """Raised in a node's main loop when it was asked to stop (SIGINT/SIGTERM)."""
+
+
+class Node:
+    def __init__(self, *, role: str, name: str, run_id: str, net: NetConfig,
+                 config_file: str | None = None) -> None:
+        self.role, self.name, self.run_id = role, name, run_id
+        self.node = f"{role}/{name}" if name else role
+        self.net, self.config_file = net, config_file
+        self.inbox: queue.Queue = queue.Queue()
+        self.published: Counter[str] = Counter()
+        self.protocol_errors = 0
+        self.session = None
+        self._pubs: dict[str, Any] = {}
+        self._keep: list[Any] = []
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+
+    # -- life cycle
+
+    def __enter__(self) -> Node:
+        self.session = open_session(self.net, config_file=self.config_file)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for obj in reversed(self._keep):
+            try:
+                obj.undeclare()
+            except Exception:  # noqa: BLE001 - best effort at teardown
+                pass
+        self._keep.clear()
+        self._pubs.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        log.info("%s: signal %d, stopping", self.node, signum)
+        self._stop.set()
+        self.inbox.put(("__stop__", None))
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    # -- publishing
+
+    def publish(self, key: str, msg: Any) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            pub = self._pubs[key] = self.session.declare_publisher(key)
+        data = encode(msg)
+        with self._lock:
+            pub.put(data)
+            self.published[key] += 1
+
+    def status(self, state: NodeState, detail: str = "") -> None:
+        msg = NodeStatus(node=self.node, role=self.role, state=state, stamp_ns=time.time_ns(),
+                         published=dict(self.published), protocol_errors=self.protocol_errors,
+                         detail=detail, pid=os.getpid())
+        self.session.put(keys.node_status(self.run_id, self.node), encode(msg))
+
+    def token(self, node: str | None = None) -> None:
+        """Declare this node (or one of its loops) alive: ``ncs/<run>/alive/<node>``."""
+        tok = self.session.liveliness().declare_token(keys.liveliness(self.run_id,
+                                                                      node or self.node))
+        self._keep.append(tok)
+
+    # -- receiving
+
+    def subscribe(self, key: str, schema: type | None = None) -> None:
+        """Decode every sample on ``key`` and queue ``(key, msg)``; bad bytes are counted."""
+
+        def on_sample(sample: Any) -> None:
+            k = str(sample.key_expr)
+            try:
+                cls = schema or keys.schema_for(k)
+                msg = decode(cls, sample.payload.to_bytes())
+            except ProtocolError as exc:
+                self.inbox.put(("__protocol_error__", (k, str(exc))))
+                return
+            self.inbox.put((k, msg))
+
+        self._keep.append(self.session.declare_subscriber(key, on_sample))
+
+    def watch_liveliness(self, key: str) -> None:
+        """Queue ``("__alive__", (key, True|False))`` for tokens appearing and vanishing."""
+        import zenoh
+
+        def on_token(sample: Any) -> None:
+            self.inbox.put(("__alive__", (str(sample.key_expr),
+                                          sample.kind == zenoh.SampleKind.PUT)))
+
+        self._keep.append(self.session.liveliness().declare_subscriber(
+            key, on_token, history=True))
+
+    def next(self, timeout: float | None) -> tuple[str, Any] | None:
+        """The next inbox item, None on timeout; raises Stop when asked to stop.
+
+        Protocol errors are logged, counted and published as channel events here,
+        once, and never reach the caller.
+        """
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                item = self.inbox.get(timeout=left)
+            except queue.Empty:
+                return None
+            if item[0] == "__stop__":
+                raise Stop()
+            if item[0] == "__protocol_error__":
+                self.protocol_error(*item[1])
+                continue
+            return item
+
+    def protocol_error(self, key: str, detail: str) -> None:
+        self.protocol_errors += 1
+        log.error("%s: protocol error on %s: %s", self.node, key, detail)
+        ev = ChannelEvent(t=-1, stamp_ns=time.time_ns(), loop=-1,
+                          kind=ChannelEventKind.PROTOCOL_ERROR, delay_ticks=0, lateness_ns=0,
+                          detail=f"{self.node} rejected a message on {key}: {detail}"[:500])
+        self.publish(keys.channel_event(self.run_id), ev)

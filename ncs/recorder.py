@@ -1,0 +1,167 @@
+"""The recorder process: every message under ``ncs/<run-id>/**`` into one MCAP file.
+
+Valid messages go to a channel per key expression with the protobuf schema
+of their type; bytes that do not decode are kept too, raw, on
+``<key>/_invalid`` (no schema), and counted as protocol errors. When the run
+stops, the recorder waits for every node's final ``NodeStatus`` and checks
+its per-topic counts against the counts the nodes say they published: a
+single missing message fails the run loudly. The file is finalised (summary,
+index) on every way out, SIGINT and SIGTERM included.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+from ncs.net import add_network_flags, net_config
+from ncs.node import Node, Stop
+from ncs.recording import open_writer, run_metadata
+from schemas import keys
+from schemas import scenario as sc
+from schemas.errors import NcsError, ProtocolError, RunError
+from schemas.messages import NodeState, NodeStatus, RunStop, decode
+
+log = logging.getLogger(__name__)
+
+FINAL_STATUS_TIMEOUT_S = 5.0
+
+
+class Recorder:
+    def __init__(self, writer, run_id: str) -> None:
+        self.writer, self.run_id = writer, run_id
+        self.counts: Counter[str] = Counter()
+        self.invalid = 0
+        self.lock = threading.Lock()
+        self.on_control = None  # callback for RunStop / NodeStatus
+
+    def on_sample(self, sample) -> None:
+        key = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        now = time.time_ns()
+        try:
+            kind = keys.parse(key)[1]
+            cls = keys.KIND_SCHEMA[kind]
+            if cls is None:
+                raise ProtocolError(f"{key} carries no messages")
+            msg = decode(cls, data)
+        except ProtocolError as exc:
+            with self.lock:
+                self.invalid += 1
+            log.error("protocol error on %s: %s (kept raw on %s/_invalid)", key, exc, key)
+            self.writer.write(key + "/_invalid", "", data, log_time_ns=now)
+            return
+        self.writer.write(key, cls.schema_name, data, log_time_ns=now,
+                          publish_time_ns=getattr(msg, "stamp_ns", 0) or now)
+        with self.lock:
+            self.counts[key] += 1
+        if isinstance(msg, NodeStatus | RunStop) and self.on_control is not None:
+            self.on_control(key, msg)
+
+
+def check_counts(recorded: Counter, finals: dict[str, NodeStatus]) -> list[str]:
+    """Topics where the recorder holds fewer messages than the nodes published."""
+    expected: Counter[str] = Counter()
+    for st in finals.values():
+        expected.update(st.published)
+    return [f"{topic}: published {n}, recorded {recorded.get(topic, 0)}"
+            for topic, n in sorted(expected.items()) if recorded.get(topic, 0) < n]
+
+
+def serve(*, scenario: sc.Scenario, run_id: str, node: Node, out: Path, mode: str,
+          ticks: int) -> int:
+    writer = open_writer(out, run_metadata(scenario, run_id=run_id, kind="bus", mode=mode,
+                                           ticks=ticks))
+    rec = Recorder(writer, run_id)
+    rec.on_control = lambda key, msg: node.inbox.put((key, msg))
+    try:
+        node.session.declare_subscriber(keys.everything(run_id), rec.on_sample)
+        node.token()
+        node.status(NodeState.READY, f"recording to {out}")
+        started: set[str] = set()
+        finals: dict[str, NodeStatus] = {}
+        stop: RunStop | None = None
+        interrupted = False
+        while stop is None:
+            try:
+                item = node.next(None)
+            except Stop:
+                interrupted = True
+                break
+            _, msg = item
+            if isinstance(msg, RunStop):
+                stop = msg
+            elif isinstance(msg, NodeStatus):
+                started.add(msg.node)
+                if msg.state in (NodeState.DONE, NodeState.FAILED):
+                    finals[msg.node] = msg
+        # the run is over: collect final statuses, then compare counts (short grace period)
+        deadline = time.monotonic() + FINAL_STATUS_TIMEOUT_S
+        while time.monotonic() < deadline:
+            pending = started - set(finals) - {"recorder"}
+            missing = check_counts(rec.counts, finals)
+            if not pending and not missing:
+                break
+            try:
+                item = node.next(0.05)
+            except Stop:
+                continue
+            if item and isinstance(item[1], NodeStatus) and item[1].state in (
+                    NodeState.DONE, NodeState.FAILED):
+                finals[item[1].node] = item[1]
+                started.add(item[1].node)
+        pending = sorted(started - set(finals) - {"recorder"})
+        missing = check_counts(rec.counts, finals)
+        total = sum(rec.counts.values())
+        writer.add_metadata("recorder", {
+            "messages": str(total), "invalid": str(rec.invalid),
+            "stop_reason": stop.reason if stop else ("interrupted" if interrupted else "?"),
+            "nodes_without_final_status": ",".join(pending),
+            "missing": "; ".join(missing)[:4000], "count_check": "ok" if not missing else "FAILED",
+        })
+    finally:
+        writer.close()
+    print(f"recorder: {total} messages on {len(rec.counts)} topics in {out}"
+          f"{f', {rec.invalid} invalid payloads kept raw' if rec.invalid else ''}",
+          file=sys.stderr)
+    if missing:
+        raise RunError("recording is missing messages: " + "; ".join(missing[:10]))
+    if pending:
+        print(f"recorder: no final status from {', '.join(pending)} (died?); counts checked "
+              "for the others", file=sys.stderr)
+    if stop is not None and stop.reason == "failed":
+        return 1
+    return 0 if stop is not None and stop.reason == "completed" else 130
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="ncs-recorder", description=__doc__.splitlines()[0])
+    add_network_flags(p)
+    p.add_argument("--out", type=Path, required=True, help="MCAP file to write")
+    p.add_argument("--ticks", type=int)
+    p.add_argument("--clock", choices=("lockstep", "realtime"))
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s recorder: %(message)s")
+    try:
+        scenario = sc.load(args.scenario)
+        with Node(role="recorder", name="", run_id=keys.check_run_id(args.run_id),
+                  net=net_config(args), config_file=args.zenoh_config) as node:
+            return serve(scenario=scenario, run_id=args.run_id, node=node, out=args.out,
+                         mode=args.clock or scenario.run.mode,
+                         ticks=args.ticks or scenario.run.ticks)
+    except NcsError as exc:
+        print(f"ncs-recorder: {exc}", file=sys.stderr)
+        return 2 if exc.__class__.__name__ == "ConfigError" else 1
+
+
+def entry() -> None:
+    raise SystemExit(main())
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

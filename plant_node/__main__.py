@@ -1,0 +1,3 @@
+from plant_node.node import entry
+
+entry()

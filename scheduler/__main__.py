@@ -1,0 +1,3 @@
+from scheduler.node import entry
+
+entry()
