@@ -1,0 +1,230 @@
+"""Every Zenoh key expression of a run, built (and parsed back) in this one module.
+
+All keys live under ``ncs/<run_id>/``::
+
+    ncs/<run>/clock/tick                   Tick
+    ncs/<run>/channel/apply                Apply
+    ncs/<run>/channel/event                ChannelEvent
+    ncs/<run>/loop/<loop>/measurement      Measurement
+    ncs/<run>/loop/<loop>/reply            ControllerReply
+    ncs/<run>/loop/<loop>/state            PlantState
+    ncs/<run>/node/<node>                  NodeStatus   (node may hold "/": plant/alg1)
+    ncs/<run>/alive/<node>                 liveliness token, no message
+    ncs/<run>/run/start                    RunStart
+    ncs/<run>/run/stop                     RunStop
+
+The same strings are the MCAP channel topics and the Rerun entity paths. :data:`KIND_SCHEMA`
+is the one topic -> schema table; :func:`schema_for` reads it for a key.
+
+Run ids, loop names and node-name segments are made of ASCII letters, digits, ``-``, ``_`` and
+``.``: anything else (``/ * $ ? #``, spaces, empty) would change the meaning of a key
+expression, so it raises :class:`~schemas.errors.ConfigError`.
+"""
+
+from __future__ import annotations
+
+import re
+import secrets
+from datetime import UTC, datetime
+
+from schemas import messages as m
+from schemas.errors import ConfigError, ProtocolError
+
+ROOT = "ncs"
+
+_NAME_RE = re.compile(r"[A-Za-z0-9_.\-]+")
+_NAME_RULE = "letters, digits, '-', '_' and '.'"
+
+# kind -> message dataclass (None: the key carries no message).
+KIND_SCHEMA: dict[str, type | None] = {
+    "tick": m.Tick,
+    "apply": m.Apply,
+    "channel_event": m.ChannelEvent,
+    "measurement": m.Measurement,
+    "reply": m.ControllerReply,
+    "state": m.PlantState,
+    "node_status": m.NodeStatus,
+    "liveliness": None,
+    "run_start": m.RunStart,
+    "run_stop": m.RunStop,
+}
+
+# (kind, fixed tail) for keys ncs/<run>/<a>/<b> without a variable part
+_FIXED: dict[tuple[str, str], str] = {
+    ("clock", "tick"): "tick",
+    ("channel", "apply"): "apply",
+    ("channel", "event"): "channel_event",
+    ("run", "start"): "run_start",
+    ("run", "stop"): "run_stop",
+}
+_LOOP_KINDS = ("measurement", "reply", "state")
+
+
+def _valid(name: object) -> bool:
+    return isinstance(name, str) and bool(_NAME_RE.fullmatch(name)) and name not in (".", "..")
+
+
+def _check_name(what: str, name: object) -> str:
+    if not _valid(name):
+        raise ConfigError(
+            f"{what} {name!r} is not valid: use only {_NAME_RULE} (not empty, not '.' or '..')"
+        )
+    return name  # type: ignore[return-value]
+
+
+def check_run_id(run_id: object) -> str:
+    """``run_id`` if it is valid in a key expression, else ConfigError."""
+    return _check_name("run id", run_id)
+
+
+def check_loop_name(loop_name: object) -> str:
+    """``loop_name`` if it is valid in a key expression, else ConfigError."""
+    return _check_name("loop name", loop_name)
+
+
+def check_node_name(node: object) -> str:
+    """``node`` (one or more valid segments joined by ``/``) or ConfigError."""
+    if not _valid_node(node):
+        raise ConfigError(
+            f"node name {node!r} is not valid: each '/'-separated part must use only "
+            f"{_NAME_RULE} (not empty, not '.' or '..')"
+        )
+    return node  # type: ignore[return-value]
+
+
+def _valid_node(node: object) -> bool:
+    return isinstance(node, str) and all(_valid(part) for part in node.split("/"))
+
+
+def _run(run_id: str) -> str:
+    return f"{ROOT}/{check_run_id(run_id)}"
+
+
+def tick(run_id: str) -> str:
+    """``ncs/<run>/clock/tick``: the scheduler's Tick."""
+    return f"{_run(run_id)}/clock/tick"
+
+
+def apply(run_id: str) -> str:
+    """``ncs/<run>/channel/apply``: sequences the channel delivers at a tick."""
+    return f"{_run(run_id)}/channel/apply"
+
+
+def channel_event(run_id: str) -> str:
+    """``ncs/<run>/channel/event``: drops, delays, idle slots, deadline misses..."""
+    return f"{_run(run_id)}/channel/event"
+
+
+def measurement(run_id: str, loop_name: str) -> str:
+    """``ncs/<run>/loop/<loop>/measurement``: plant to controller."""
+    return f"{_run(run_id)}/loop/{check_loop_name(loop_name)}/measurement"
+
+
+def reply(run_id: str, loop_name: str) -> str:
+    """``ncs/<run>/loop/<loop>/reply``: controller to channel."""
+    return f"{_run(run_id)}/loop/{check_loop_name(loop_name)}/reply"
+
+
+def state(run_id: str, loop_name: str) -> str:
+    """``ncs/<run>/loop/<loop>/state``: what the plant did at a tick."""
+    return f"{_run(run_id)}/loop/{check_loop_name(loop_name)}/state"
+
+
+def node_status(run_id: str, node: str) -> str:
+    """``ncs/<run>/node/<node>``: a node's NodeStatus."""
+    return f"{_run(run_id)}/node/{check_node_name(node)}"
+
+
+def liveliness(run_id: str, node: str) -> str:
+    """``ncs/<run>/alive/<node>``: a node's liveliness token."""
+    return f"{_run(run_id)}/alive/{check_node_name(node)}"
+
+
+def run_start(run_id: str) -> str:
+    """``ncs/<run>/run/start``: RunStart."""
+    return f"{_run(run_id)}/run/start"
+
+
+def run_stop(run_id: str) -> str:
+    """``ncs/<run>/run/stop``: RunStop."""
+    return f"{_run(run_id)}/run/stop"
+
+
+def everything(run_id: str) -> str:
+    """``ncs/<run>/**``: every key of the run (what a recorder subscribes to)."""
+    return f"{_run(run_id)}/**"
+
+
+def every_loop(run_id: str, kind: str) -> str:
+    """``ncs/<run>/loop/*/<kind>`` for kind in measurement, reply, state."""
+    if kind not in _LOOP_KINDS:
+        raise ConfigError(f"loop key kind {kind!r} is not one of {', '.join(_LOOP_KINDS)}")
+    return f"{_run(run_id)}/loop/*/{kind}"
+
+
+def every_node(run_id: str) -> str:
+    """``ncs/<run>/node/**``: every NodeStatus."""
+    return f"{_run(run_id)}/node/**"
+
+
+def every_liveliness(run_id: str) -> str:
+    """``ncs/<run>/alive/**``: every liveliness token of the run."""
+    return f"{_run(run_id)}/alive/**"
+
+
+def parse(key: str) -> tuple[str, str, str | None]:
+    """Inverse of the builders: ``key`` -> ``(run_id, kind, loop_or_node or None)``.
+
+    ``kind`` is a key of :data:`KIND_SCHEMA` (``"tick"``, ``"state"``, ``"node_status"``...).
+    A key that no builder makes (wildcards included) raises ProtocolError.
+    """
+    parts = key.split("/") if isinstance(key, str) else []
+    if len(parts) >= 4 and parts[0] == ROOT and _valid(parts[1]):
+        run_id, rest = parts[1], parts[2:]
+        if len(rest) == 2 and (kind := _FIXED.get((rest[0], rest[1]))) is not None:
+            return run_id, kind, None
+        if len(rest) == 3 and rest[0] == "loop" and rest[2] in _LOOP_KINDS and _valid(rest[1]):
+            return run_id, rest[2], rest[1]
+        if rest[0] in ("node", "alive") and _valid_node(node := "/".join(rest[1:])):
+            return run_id, "node_status" if rest[0] == "node" else "liveliness", node
+    raise ProtocolError(f"{key!r} is not an ncs key expression")
+
+
+def schema_for(key: str) -> type:
+    """The message dataclass published on ``key`` (ProtocolError for liveliness keys)."""
+    kind = parse(key)[1]
+    cls = KIND_SCHEMA[kind]
+    if cls is None:
+        raise ProtocolError(f"{key!r} is a {kind} key: it carries no message")
+    return cls
+
+
+def new_run_id() -> str:
+    """A short unique run id, ``r<yyyymmddHHMMSS>-<6 hex>`` (UTC)."""
+    return f"r{datetime.now(UTC):%Y%m%d%H%M%S}-{secrets.token_hex(3)}"
+
+
+__all__ = [
+    "KIND_SCHEMA",
+    "ROOT",
+    "apply",
+    "channel_event",
+    "check_loop_name",
+    "check_node_name",
+    "check_run_id",
+    "every_liveliness",
+    "every_loop",
+    "every_node",
+    "everything",
+    "liveliness",
+    "measurement",
+    "new_run_id",
+    "node_status",
+    "parse",
+    "reply",
+    "run_start",
+    "run_stop",
+    "schema_for",
+    "state",
+    "tick",
+]
