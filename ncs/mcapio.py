@@ -1,0 +1,567 @@
+"""MCAP recordings: the source of truth of a run, written and read back.
+
+Writing: :class:`RecordingWriter` puts already-encoded protobuf messages into a zstd-chunked,
+indexed MCAP file with a summary. Each message type gets one schema (name ``ncs.v1.<Type>``,
+encoding ``protobuf``, data = the serialized ``FileDescriptorSet`` of ``ncs/v1/messages.proto``)
+and each topic (the Zenoh key expression) one channel, both registered on first use, so the
+file is self-describing: Rerun, Foxglove and ``google.protobuf`` decode it without this code.
+Every method takes a lock: Zenoh callbacks arrive on other threads.
+
+Reading: :func:`open_recording` returns a :class:`Recording`. A complete file is read through
+its summary and chunk indexes (only the chunks a query needs, in log-time order). A file
+without summary, or cut short because the writer was killed, is read sequentially: everything
+intact up to the damage is yielded, ``truncated`` is set and ``warnings`` says where reading
+stopped. A file that is not MCAP at all raises :class:`~schemas.errors.ProtocolError`.
+
+Times are integer nanoseconds: ``log_time_ns`` (when the recorder got the message) and
+``publish_time_ns`` (when it was sent, ``log_time_ns`` if unknown). Time windows are half-open,
+``start_ns <= log_time_ns < end_ns``.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import struct
+import threading
+import zlib
+from collections.abc import Iterable, Iterator, Mapping
+from operator import itemgetter
+from typing import IO, Any
+
+import zstandard
+from mcap.exceptions import EndOfFile
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, ChunkIndex, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.summary import Summary
+from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
+
+from schemas import messages
+from schemas.errors import ProtocolError
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"\x89MCAP0\r\n"
+SCHEMA_ENCODING = "protobuf"
+MESSAGE_ENCODING = "protobuf"
+PROFILE = ""  # no ROS profile: plain protobuf
+LIBRARY = f"ncs-cosim; {LIBRARY_IDENTIFIER}"
+DEFAULT_CHUNK_SIZE = 1024 * 1024  # bytes of uncompressed records per chunk
+
+_FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, offset_start, crc
+_U64_MAX = 2**64 - 1
+
+RecordedMessage = tuple[str, str, int, bytes]
+"""``(topic, schema_name, log_time_ns, data)`` as yielded by :meth:`Recording.iter`."""
+
+
+def _check_metadata(name: str, data: Mapping[str, str]) -> dict[str, str]:
+    if not isinstance(name, str) or not isinstance(data, Mapping):
+        raise TypeError(f"metadata {name!r}: expected a name and a dict[str, str]")
+    bad = [k for k, v in data.items() if not isinstance(k, str) or not isinstance(v, str)]
+    if bad:
+        raise TypeError(f"metadata {name!r}: values must be str (keys {bad!r} are not)")
+    return dict(data)
+
+
+class RecordingWriter:
+    """Thread-safe MCAP writer for a run's messages (protobuf bytes, one channel per topic).
+
+    ``path_or_file`` is a path (opened, and closed by :meth:`close`) or a binary file object
+    (left open). ``metadata`` records (name -> str dict, e.g. the scenario and versions) are
+    written first, so even a file cut short keeps them. :meth:`flush` ends the current chunk
+    and writes it out: what a killed recorder loses is at most what came after the last flush
+    (or the last ``chunk_size`` bytes).
+    """
+
+    def __init__(
+        self,
+        path_or_file: str | os.PathLike[str] | IO[bytes],
+        *,
+        metadata: Mapping[str, Mapping[str, str]] | None = None,
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+    ) -> None:
+        self._lock = threading.Lock()
+        self._owns_file = isinstance(path_or_file, str | os.PathLike)
+        self._file: IO[bytes] = (
+            open(path_or_file, "wb")  # noqa: SIM115 - closed in close()
+            if self._owns_file
+            else path_or_file  # type: ignore[assignment]
+        )
+        self.name = os.fspath(path_or_file) if self._owns_file else repr(path_or_file)
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=LIBRARY)
+        self._schema_ids: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
+        self._counts: dict[str, int] = {}
+        self._closed = False
+        for name, data in (metadata or {}).items():
+            self.add_metadata(name, data)
+        self._file.flush()  # header and metadata reach the file even if the process dies
+
+    # -- writing
+
+    def _channel_for(self, topic: str, schema_name: str) -> int:
+        """Channel id for ``topic``, registering schema and channel on first use (locked)."""
+        entry = self._channels.get(topic)
+        if entry is not None:
+            if entry[1] != schema_name:
+                raise ProtocolError(
+                    f"{self.name}: topic {topic!r} carries {entry[1]}, not {schema_name}"
+                )
+            return entry[0]
+        if schema_name not in messages.MESSAGE_TYPES:
+            raise ProtocolError(f"{self.name}: unknown schema {schema_name!r} for {topic!r}")
+        schema_id = self._schema_ids.get(schema_name)
+        if schema_id is None:
+            schema_id = self._writer.register_schema(
+                name=schema_name, encoding=SCHEMA_ENCODING, data=messages.file_descriptor_set()
+            )
+            self._schema_ids[schema_name] = schema_id
+        channel_id = self._writer.register_channel(
+            topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema_id
+        )
+        self._channels[topic] = (channel_id, schema_name)
+        self._counts[topic] = 0
+        return channel_id
+
+    def write(
+        self,
+        topic: str,
+        schema_name: str,
+        data: bytes,
+        *,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Append one encoded message on ``topic`` (a key expression) of type ``schema_name``."""
+        if publish_time_ns is None:
+            publish_time_ns = log_time_ns
+        if not (0 <= log_time_ns <= _U64_MAX and 0 <= publish_time_ns <= _U64_MAX):
+            raise ValueError(f"{topic}: times must be non-negative ns, got {log_time_ns}")
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"{self.name}: write to a closed recording")
+            channel_id = self._channel_for(topic, schema_name)
+            n = self._counts[topic]
+            self._writer.add_message(
+                channel_id=channel_id,
+                log_time=log_time_ns,
+                data=data,
+                publish_time=publish_time_ns,
+                sequence=n & 0xFFFFFFFF,
+            )
+            self._counts[topic] = n + 1
+
+    def write_message(
+        self, topic: str, msg: Any, log_time_ns: int, *, publish_time_ns: int | None = None
+    ) -> None:
+        """Encode a message dataclass and append it."""
+        self.write(
+            topic,
+            msg.schema_name,
+            messages.encode(msg),
+            log_time_ns=log_time_ns,
+            publish_time_ns=publish_time_ns,
+        )
+
+    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
+        """Add a metadata record (str -> str), e.g. ``"scenario"`` or ``"versions"``."""
+        record = _check_metadata(name, data)
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"{self.name}: metadata added to a closed recording")
+            self._writer.add_metadata(name, record)
+
+    def flush(self) -> None:
+        """Close the current chunk and push everything written so far to the file."""
+        with self._lock:
+            if not self._closed:
+                self._writer.flush()
+
+    def counts(self) -> dict[str, int]:
+        """Messages written so far, per topic."""
+        with self._lock:
+            return dict(self._counts)
+
+    def close(self) -> None:
+        """Write the summary and footer (idempotent); close the file if this opened it."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._writer.finish()
+                self._file.flush()
+            finally:
+                if self._owns_file:
+                    self._file.close()
+        log.debug("closed %s: %d messages", self.name, sum(self._counts.values()))
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --------------------------------------------------------------------------- reading
+
+_HEADER = struct.Struct("<BQ")  # record opcode, length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_MESSAGE_HEAD_SIZE = _MESSAGE_HEAD.size
+_OP_MESSAGE = int(Opcode.MESSAGE)
+_LOG_TIME = itemgetter(2)
+
+
+class Recording:
+    """A recording opened for reading (see :func:`open_recording`).
+
+    ``truncated`` is True when the file has no footer (the writer did not close it, e.g. it
+    was killed) or reading hit damage; ``warnings`` then says what happened and where.
+    Every query opens the file anew, so a Recording holds no file handle.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = os.fspath(path)
+        self.truncated = False
+        self.warnings: list[str] = []
+        self._summary: Summary | None = None
+        with open(self.path, "rb") as f:
+            head = f.read(len(MAGIC))
+            if not head:
+                raise ProtocolError(f"{self.path} is not an MCAP file: it is empty")
+            if head != MAGIC:
+                raise ProtocolError(
+                    f"{self.path} is not an MCAP file (it starts with {head!r}, "
+                    f"not the MCAP magic {MAGIC!r})"
+                )
+            self.size_bytes = f.seek(0, io.SEEK_END)
+            self._summary = self._read_summary(f)
+
+    def _warn(self, text: str) -> None:
+        if text not in self.warnings:
+            self.warnings.append(text)
+            log.warning("%s", text)
+
+    def _read_summary(self, f: IO[bytes]) -> Summary | None:
+        """The summary if the file ends in a footer and has chunk indexes, else None."""
+        footer_ok = False
+        if self.size_bytes >= 2 * len(MAGIC) + _FOOTER_RECORD_SIZE:
+            f.seek(-len(MAGIC), io.SEEK_END)
+            footer_ok = f.read(len(MAGIC)) == MAGIC
+        if not footer_ok:
+            self.truncated = True
+            self._warn(
+                f"{self.path}: no MCAP footer at the end of its {self.size_bytes} bytes (the "
+                "writer did not close it, e.g. it was killed): reading it sequentially up to "
+                "the damage"
+            )
+            return None
+        try:
+            f.seek(0)  # SeekingReader checks the magic where the file stands
+            summary = SeekingReader(f).get_summary()
+        except Exception as e:  # any damage in the summary section: fall back to streaming
+            self._warn(
+                f"{self.path}: summary section unreadable ({type(e).__name__}: {e}): "
+                "reading it sequentially"
+            )
+            return None
+        if summary is None or not summary.chunk_indexes:
+            return None
+        return summary
+
+    # -- metadata and counts
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """Metadata records by name (records with the same name are merged, later wins)."""
+        out: dict[str, dict[str, str]] = {}
+        with open(self.path, "rb") as f:
+            records = (
+                SeekingReader(f).iter_metadata()
+                if self._summary is not None
+                else self._stream_records(f, emit_chunks=True)  # chunks are not unpacked
+            )
+            for record in records:
+                if isinstance(record, Metadata):
+                    out.setdefault(record.name, {}).update(record.metadata)
+        return out
+
+    def summary_counts(self) -> dict[str, int]:
+        """Messages per topic: from the summary statistics if present, else by reading."""
+        summary = self._summary
+        if summary is not None and summary.statistics is not None:
+            counts: dict[str, int] = {}
+            for channel_id, n in summary.statistics.channel_message_counts.items():
+                channel = summary.channels.get(channel_id)
+                if channel is not None:
+                    counts[channel.topic] = counts.get(channel.topic, 0) + n
+            return counts
+        counts = {}
+        for topic, _schema, _t, _data in self.iter(log_time_order=False):
+            counts[topic] = counts.get(topic, 0) + 1
+        return counts
+
+    # -- messages
+
+    def iter(
+        self,
+        topics: Iterable[str] | str | None = None,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+        *,
+        log_time_order: bool = True,
+    ) -> Iterator[RecordedMessage]:
+        """``(topic, schema_name, log_time_ns, data)`` of each message, oldest first.
+
+        ``topics`` limits the topics; ``start_ns <= log_time_ns < end_ns`` the time window.
+        With ``log_time_order=False`` messages come in file order (cheaper, and for our
+        recorder nearly the same).
+        """
+        if isinstance(topics, str):
+            topics = (topics,)
+        wanted = None if topics is None else set(topics)
+        if start_ns is not None and end_ns is not None and end_ns < start_ns:
+            raise ValueError(f"end_ns {end_ns} comes before start_ns {start_ns}")
+        if self._summary is not None:
+            return self._iter_indexed(self._summary, wanted, start_ns, end_ns, log_time_order)
+        return self._iter_streaming(wanted, start_ns, end_ns, log_time_order)
+
+    def iter_decoded(
+        self,
+        topics: Iterable[str] | str | None = None,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+        *,
+        log_time_order: bool = True,
+    ) -> Iterator[Any]:
+        """The messages of :meth:`iter`, decoded into ``schemas.messages`` dataclasses."""
+        decode = messages.decode
+        for _topic, schema_name, _t, data in self.iter(
+            topics, start_ns, end_ns, log_time_order=log_time_order
+        ):
+            yield decode(schema_name, data)
+
+    # -- indexed reading
+
+    def _iter_indexed(
+        self,
+        summary: Summary,
+        wanted: set[str] | None,
+        start_ns: int | None,
+        end_ns: int | None,
+        log_time_order: bool,
+    ) -> Iterator[RecordedMessage]:
+        channels: dict[int, tuple[str, str]] = {}
+        for channel in summary.channels.values():
+            if wanted is None or channel.topic in wanted:
+                schema = summary.schemas.get(channel.schema_id)
+                channels[channel.id] = (channel.topic, schema.name if schema else "")
+        chunks = [
+            ci for ci in summary.chunk_indexes if _chunk_wanted(ci, channels, start_ns, end_ns)
+        ]
+        if not channels or not chunks:
+            return
+        if not log_time_order:
+            chunks.sort(key=lambda ci: ci.chunk_start_offset)
+            with open(self.path, "rb") as f:
+                for ci in chunks:
+                    yield from self._chunk_messages(f, ci, channels, start_ns, end_ns)
+            return
+        # Chunks whose time ranges overlap are merged; the others follow one another.
+        chunks.sort(key=lambda ci: (ci.message_start_time, ci.chunk_start_offset))
+        pending: list[RecordedMessage] = []
+        pending_end = -1
+        with open(self.path, "rb") as f:
+            for ci in chunks:
+                if pending and ci.message_start_time > pending_end:
+                    pending.sort(key=_LOG_TIME)  # stable: ties keep file order
+                    yield from pending
+                    pending = []
+                pending += self._chunk_messages(f, ci, channels, start_ns, end_ns)
+                pending_end = max(pending_end, ci.message_end_time)
+            pending.sort(key=_LOG_TIME)
+            yield from pending
+
+    def _chunk_messages(
+        self,
+        f: IO[bytes],
+        ci: ChunkIndex,
+        channels: dict[int, tuple[str, str]],
+        start_ns: int | None,
+        end_ns: int | None,
+    ) -> list[RecordedMessage]:
+        """The wanted messages of one chunk, in file order (records parsed in place)."""
+        where = f"{self.path}: chunk at byte {ci.chunk_start_offset}"
+        try:
+            f.seek(ci.chunk_start_offset)
+            opcode, _length = _HEADER.unpack(f.read(_HEADER.size))
+            if opcode != Opcode.CHUNK:
+                raise ValueError(f"record {opcode:#x} is not a chunk")
+            buf = _decompress(Chunk.read(_ReadStream(f)))
+        except Exception as e:
+            raise ProtocolError(f"{where} is damaged: {type(e).__name__}: {e}") from None
+        out: list[RecordedMessage] = []
+        append = out.append
+        unpack_header = _HEADER.unpack_from
+        unpack_message = _MESSAGE_HEAD.unpack_from
+        pos, size = 0, len(buf)
+        try:
+            while pos < size:
+                opcode, length = unpack_header(buf, pos)
+                body = pos + 9
+                pos = body + length
+                if opcode != _OP_MESSAGE:
+                    continue
+                channel_id, _seq, log_time, _publish_time = unpack_message(buf, body)
+                channel = channels.get(channel_id)
+                if channel is None:
+                    continue
+                if (start_ns is not None and log_time < start_ns) or (
+                    end_ns is not None and log_time >= end_ns
+                ):
+                    continue
+                append((channel[0], channel[1], log_time, buf[body + _MESSAGE_HEAD_SIZE : pos]))
+        except struct.error as e:
+            raise ProtocolError(f"{where}: record at offset {pos} is damaged: {e}") from None
+        if pos != size:
+            raise ProtocolError(f"{where}: last record runs past the end of the chunk")
+        return out
+
+    # -- sequential reading (no summary, or damaged)
+
+    def _stream_records(self, f: IO[bytes], *, emit_chunks: bool) -> Iterator[Any]:
+        """Records from the start of ``f`` until the footer or the first damage."""
+        records = StreamReader(f, emit_chunks=emit_chunks, validate_crcs=True).records
+        intact_until = len(MAGIC)
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except Exception as e:  # truncation or corruption: stop, say where
+                self.truncated = True
+                reason = (
+                    "the file ends before its footer"
+                    if isinstance(e, EndOfFile)
+                    else f"{type(e).__name__}: {e}"
+                )
+                self._warn(
+                    f"{self.path}: stopped reading at byte {intact_until} of {self.size_bytes} "
+                    f"({reason}); the records before it are intact"
+                )
+                return
+            intact_until = f.tell()
+            yield record
+
+    def _iter_streaming(
+        self,
+        wanted: set[str] | None,
+        start_ns: int | None,
+        end_ns: int | None,
+        log_time_order: bool,
+    ) -> Iterator[RecordedMessage]:
+        schemas: dict[int, str] = {}
+        channels: dict[int, tuple[str, str] | None] = {}  # None: not wanted
+        out: list[RecordedMessage] = []
+        with open(self.path, "rb") as f:
+            for record in self._stream_records(f, emit_chunks=False):
+                if isinstance(record, Message):
+                    channel = channels.get(record.channel_id)
+                    if channel is None:
+                        if record.channel_id not in channels:
+                            raise ProtocolError(
+                                f"{self.path}: message on unknown channel {record.channel_id}"
+                            )
+                        continue
+                    t = record.log_time
+                    if (start_ns is not None and t < start_ns) or (
+                        end_ns is not None and t >= end_ns
+                    ):
+                        continue
+                    item = (channel[0], channel[1], t, record.data)
+                    if log_time_order:
+                        out.append(item)
+                    else:
+                        yield item
+                elif isinstance(record, Channel):
+                    keep = wanted is None or record.topic in wanted
+                    schema_name = schemas.get(record.schema_id, "")
+                    channels[record.id] = (record.topic, schema_name) if keep else None
+                elif isinstance(record, Schema):
+                    schemas[record.id] = record.name
+        if log_time_order:
+            out.sort(key=_LOG_TIME)
+            yield from out
+
+
+class _ReadStream:
+    """The minimal ``ReadDataStream`` that ``mcap.records.Chunk.read`` needs, on a file."""
+
+    __slots__ = ("_f",)
+
+    def __init__(self, f: IO[bytes]) -> None:
+        self._f = f
+
+    def read(self, n: int) -> bytes:
+        data = self._f.read(n)
+        if len(data) != n:
+            raise EndOfFile()
+        return data
+
+    def read4(self) -> int:
+        return int.from_bytes(self.read(4), "little")
+
+    def read8(self) -> int:
+        return int.from_bytes(self.read(8), "little")
+
+
+def _chunk_wanted(
+    ci: ChunkIndex, channels: Mapping[int, object], start_ns: int | None, end_ns: int | None
+) -> bool:
+    """Whether a chunk may hold messages of ``channels`` in the window, by its index."""
+    if start_ns is not None and ci.message_end_time < start_ns:
+        return False
+    if end_ns is not None and ci.message_start_time >= end_ns:
+        return False
+    # without message indexes a chunk's channels are unknown until it is read
+    return not ci.message_index_offsets or not channels.keys().isdisjoint(ci.message_index_offsets)
+
+
+def _decompress(chunk: Chunk) -> bytes:
+    """The chunk's records, decompressed and checked (ValueError if damaged)."""
+    if chunk.compression == "zstd":
+        data = zstandard.ZstdDecompressor().decompress(
+            chunk.data, max_output_size=chunk.uncompressed_size
+        )
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        raise ValueError(f"compression {chunk.compression!r} is not supported")
+    if len(data) != chunk.uncompressed_size:
+        raise ValueError(f"it holds {len(data)} bytes, its header says {chunk.uncompressed_size}")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("CRC mismatch")
+    return data
+
+
+def open_recording(path: str | os.PathLike[str]) -> Recording:
+    """Open an MCAP recording for reading (ProtocolError if it is not MCAP)."""
+    return Recording(path)
+
+
+__all__ = [
+    "MESSAGE_ENCODING",
+    "SCHEMA_ENCODING",
+    "RecordedMessage",
+    "Recording",
+    "RecordingWriter",
+    "open_recording",
+]
