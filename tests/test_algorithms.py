@@ -1,0 +1,399 @@
+"""Closed-loop properties of Algorithms 1-3 (../shared/spec/fsclf-mpc.md §4-§6), real solves.
+
+Every number asserted here was measured first (see the comment at each bound);
+the bounds leave a margin for solver tolerance, not for a different behaviour.
+Simulations are run once per module (``paper`` fixtures) and shared.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import subprocess
+import sys
+import tomllib
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller_node.ocp import Ocp
+from ncs.simulate import SimResult, simulate
+from schemas import scenario as sc
+from schemas.messages import (
+    ChannelEvent,
+    ChannelEventKind,
+    ControllerReply,
+    InputSource,
+    ReplyKind,
+    SolveStatus,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "scenarios" / "paper.toml"
+ROUND_ROBIN = ROOT / "scenarios" / "round-robin.toml"
+
+# The reference example of spec §6, written out again so that the checks below do not
+# reuse the code under test.
+A_REF = np.array([[1.0, 1.0, 0.0], [0.0, 1.0, 1.0], [0.0, 0.0, 1.5]])
+B_REF = np.array([[0.0], [0.0], [1.0]])
+P_REF = np.array([[1.0, 0.0, 0.25], [0.0, 1.0, 0.25], [0.25, 0.25, 1.0]])
+M_REF = 6
+
+
+def disturbance(t: int) -> np.ndarray:
+    """The perturbed plant's additive term on ``x1+`` (spec §6), at tick ``t``."""
+    return np.array([0.1 * math.sin(t / 4.0), 0.0, 0.0])
+
+
+@dataclass
+class Run:
+    result: SimResult
+    replies: dict[int, list[ControllerReply]]  # loop index -> replies in tick order
+    events: list[ChannelEvent]
+
+    def loop_index(self, name: str) -> int:
+        return self.result.scenario.loop(name).index
+
+    def states(self, name: str):
+        return self.result.loops[name].states
+
+    def x(self, name: str) -> np.ndarray:
+        return np.array([s.x for s in self.states(name)])
+
+    def u(self, name: str) -> np.ndarray:
+        return np.array([s.u for s in self.states(name)])
+
+    def sequences(self, name: str) -> list[ControllerReply]:
+        return [r for r in self.replies[self.loop_index(name)] if r.kind == ReplyKind.SEQUENCE]
+
+
+def run(scenario: sc.Scenario, **kw) -> Run:
+    replies: dict[int, list[ControllerReply]] = {lp.index: [] for lp in scenario.loops}
+    events: list[ChannelEvent] = []
+
+    def emit(key: str, msg: object) -> None:
+        if isinstance(msg, ControllerReply):
+            replies[msg.loop].append(msg)
+        elif isinstance(msg, ChannelEvent):
+            events.append(msg)
+
+    return Run(simulate(scenario, emit=emit, **kw), replies, events)
+
+
+@pytest.fixture(scope="module")
+def paper() -> Run:
+    return run(sc.load(PAPER))
+
+
+@pytest.fixture(scope="module")
+def paper_ipopt() -> Run:
+    return run(sc.load(PAPER), solver="ipopt")
+
+
+def max_abs_x1_after_transient(r: Run, name: str) -> float:
+    return float(np.abs(r.x(name)[M_REF:, 0]).max())
+
+
+def input_roughness(r: Run, name: str) -> float:
+    """Sum of squared input differences over the ticks after the transient (t >= M)."""
+    return float(np.sum(np.diff(r.u(name)[M_REF:], axis=0) ** 2))
+
+
+def ncs_command() -> list[str]:
+    script = Path(sys.executable).with_name("ncs")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "ncs.cli"]
+
+
+# ------------------------------------------------------------------ Algorithms 1 and 2, nominal
+
+
+def test_nominal_alg1_and_alg2_give_the_same_trajectory(paper):
+    """Principle of optimality: the OCP-1 plan's tail solves OCP-2_h (measured 4.1e-8)."""
+    x1, x2 = paper.x("alg1-nominal"), paper.x("alg2-nominal")
+    assert x1.shape == x2.shape == (60, 3)
+    np.testing.assert_allclose(x2, x1, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(paper.u("alg2-nominal"), paper.u("alg1-nominal"), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["alg1-nominal", "alg2-nominal"])
+def test_nominal_alg1_and_alg2_converge(paper, name):
+    states = paper.states(name)
+    assert states[0].v == pytest.approx(3.0)  # V(-1, 1, 1)
+    assert states[-1].v < 1e-10  # measured 3.9e-14
+    # the contraction holds block by block: V(x(kM + M)) <= c V(x(kM))
+    v = np.array([s.v for s in states])
+    blocks = v[::M_REF]
+    assert np.all(blocks[1:] <= 0.9 * blocks[:-1] + 1e-12)
+
+
+def test_alg1_sends_one_sequence_per_block_and_leaves_other_grants_unused(paper):
+    """Schedule "all": 60 grants, 10 block starts with an M-step sequence, 50 unused grants."""
+    i = paper.loop_index("alg1-nominal")
+    replies = paper.replies[i]
+    assert len(replies) == 60
+    seqs = [r for r in replies if r.kind == ReplyKind.SEQUENCE]
+    assert [r.t for r in seqs] == list(range(0, 60, M_REF))
+    assert all(r.sequence.steps == M_REF and r.stats.problem == "OCP-1" for r in seqs)
+    unused = [e for e in paper.events if e.kind == ChannelEventKind.UNUSED_GRANT and e.loop == i]
+    assert len(unused) == 50
+
+
+# ------------------------------------------------------------------ under the perturbation
+
+
+def test_alg2_shrinks_the_deviation_of_x1_after_the_transient(paper):
+    """Spec §6: re-optimising clearly beats Algorithm 1 (measured 0.386 vs 0.589, ratio 0.66)."""
+    a1 = max_abs_x1_after_transient(paper, "alg1-perturbed")
+    a2 = max_abs_x1_after_transient(paper, "alg2-perturbed")
+    assert a2 < 0.8 * a1
+
+
+def test_infeasible_ocp2_is_reported_as_tail_and_the_run_goes_on(paper):
+    states = paper.states("alg2-perturbed")
+    assert [s.t for s in states] == list(range(60))  # no tick missing
+    bad = [s.t for s in states if s.seq_status == SolveStatus.INFEASIBLE_TAIL]
+    assert bad  # measured: t = 23, 34, 35, 46, 47, 58, 59
+    assert paper.result.loops["alg2-perturbed"].infeasible == len(bad)
+    # never at a block start: OCP-1 is feasible there, V being a 3-step fs-CLF and U = R
+    steps_left = [M_REF - t % M_REF for t in bad]
+    assert all(h < M_REF for h in steps_left)
+    # "most often for small h" (measured: all have h <= 2)
+    assert sum(h <= 2 for h in steps_left) > len(steps_left) / 2
+
+    seqs = {r.t: r for r in paper.sequences("alg2-perturbed")}
+    assert sorted(seqs) == list(range(60))  # Algorithm 2 answers every grant
+    for t in bad:
+        reply = seqs[t]
+        assert reply.stats is not None and reply.stats.status == SolveStatus.INFEASIBLE_TAIL
+        assert reply.stats.slack < 0  # the failed solve's contraction violation is reported
+        assert reply.sequence.status == SolveStatus.INFEASIBLE_TAIL
+        # the fallback is the not yet applied tail of the last accepted plan
+        t_acc = max(k for k, r in seqs.items() if k < t and r.stats.status == SolveStatus.OPTIMAL)
+        plan = np.array(seqs[t_acc].sequence.u).reshape(-1, 1)
+        np.testing.assert_array_equal(np.array(reply.sequence.u).reshape(-1, 1), plan[t - t_acc :])
+        assert states[t].u == tuple(plan[t - t_acc])
+    # the controller goes on re-optimising after every failure
+    assert all(
+        seqs[t + 1].stats.status == SolveStatus.OPTIMAL
+        for t in bad
+        if t + 1 < 60 and t + 1 not in bad
+    )
+
+
+def soft_variant(tmp_path: Path) -> Path:
+    """paper.toml reduced to the alg2-perturbed loop, with ``infeasible = "soft"``."""
+    text = PAPER.read_text(encoding="utf-8")
+    head, *loops = text.split("[[loops]]")
+    (body,) = [b for b in loops if 'name = "alg2-perturbed"' in b]
+    path = tmp_path / "paper-soft.toml"
+    path.write_text(f'{head}[[loops]]{body.rstrip()}\ninfeasible = "soft"\n', encoding="utf-8")
+    return path
+
+
+def test_soft_contraction_reports_infeasible_soft(tmp_path):
+    scenario = sc.load(soft_variant(tmp_path))
+    assert [lp.infeasible for lp in scenario.loops] == ["soft"]
+    r = run(scenario)
+    states = r.states("alg2-perturbed")
+    assert [s.t for s in states] == list(range(60))
+    statuses = Counter(SolveStatus(s.seq_status) for s in states)
+    assert statuses[SolveStatus.INFEASIBLE_TAIL] == 0
+    assert statuses[SolveStatus.INFEASIBLE_SOFT] > 0  # measured 7, at the same ticks as tail
+    soft = [
+        x for x in r.sequences("alg2-perturbed") if x.stats.status == SolveStatus.INFEASIBLE_SOFT
+    ]
+    assert len(soft) == statuses[SolveStatus.INFEASIBLE_SOFT]
+    for x in soft:
+        assert x.sequence.status == SolveStatus.INFEASIBLE_SOFT
+        assert x.stats.slack < 0  # the violation of the softened constraint is visible
+        assert x.sequence.steps == M_REF - x.t % M_REF  # a fresh soft plan, not a tail
+
+
+# ------------------------------------------------------------------ Algorithm 3
+
+
+def test_alg3_nominal_converges(paper):
+    assert paper.states("alg3-nominal")[-1].v < 1e-10  # measured 3.3e-17
+
+
+def test_alg3_perturbed_is_comparable_to_alg2(paper):
+    """Criterion: max |x1| after the transient within a factor 2 of Algorithm 2's.
+
+    Measured 0.363 (Algorithm 3) vs 0.386 (Algorithm 2), ratio 0.94.
+    """
+    a2 = max_abs_x1_after_transient(paper, "alg2-perturbed")
+    a3 = max_abs_x1_after_transient(paper, "alg3-perturbed")
+    assert 0.5 * a2 <= a3 <= 2.0 * a2
+
+
+def test_alg3_perturbed_is_smoother_than_the_contractive_algorithms(paper):
+    """Sum of squared input differences for t >= M.
+
+    Measured 0.0033 (Algorithm 3) vs 1.25 (Algorithm 2) and 3.07 (Algorithm 1).
+    Over the whole run the first inputs dominate (63.4 vs 65.2 and 66.9): not asserted.
+    """
+    r3 = input_roughness(paper, "alg3-perturbed")
+    assert r3 < 0.1 * input_roughness(paper, "alg2-perturbed")
+    assert r3 < 0.1 * input_roughness(paper, "alg1-perturbed")
+
+
+# ------------------------------------------------------------------ round robin over 3 loops
+
+
+def test_round_robin_alg1_one_sequence_per_block_and_no_underrun():
+    scenario = sc.load(ROUND_ROBIN)
+    L = len(scenario.loops)
+    assert L == 3 and all(lp.algorithm == 1 and lp.M == L for lp in scenario.loops)
+    # schedule arithmetic: slot t mod 3 grants loop t mod 3 only, so loop i is granted at
+    # t = i, i + 3, ...: every grant is at t_block + M, a block start; none inside a block
+    assert scenario.channel.slots == ((0,), (1,), (2,))
+    r = run(scenario)
+    assert not [e for e in r.events if e.kind == ChannelEventKind.UNUSED_GRANT]
+    for lp in scenario.loops:
+        replies = r.replies[lp.index]
+        assert [x.t for x in replies] == list(range(lp.index, 60, L))
+        assert all(x.kind == ReplyKind.SEQUENCE and x.sequence.steps == lp.M for x in replies)
+        assert all(x.stats.status == SolveStatus.OPTIMAL for x in replies)
+        states = r.states(lp.name)
+        fallback = [
+            s.t
+            for s in states
+            if s.source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD)
+        ]
+        assert fallback == list(range(lp.index))  # only before the loop's first grant
+        assert r.result.loops[lp.name].underruns == lp.index
+        assert states[-1].v < 1e-6  # measured <= 5.4e-9
+
+
+# ------------------------------------------------------------------ fast solver vs IPOPT
+
+
+def test_sqp_and_ipopt_give_the_same_trajectories(paper, paper_ipopt):
+    """Measured max |x_sqp - x_ipopt|: 4.2e-6 (alg2-perturbed), <= 4.1e-8 on the other loops."""
+    worst = {}
+    for name in paper.result.loops:
+        worst[name] = float(np.abs(paper.x(name) - paper_ipopt.x(name)).max())
+        np.testing.assert_allclose(paper.u(name), paper_ipopt.u(name), rtol=0, atol=5e-5)
+    assert max(worst.values()) < 1e-5, worst
+    assert [s.seq_status for s in paper.states("alg2-perturbed")] == [
+        s.seq_status for s in paper_ipopt.states("alg2-perturbed")
+    ]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason=(
+        "controller_node/ocp.py _SQP_OPTS convexify_strategy='regularize' turns the positive "
+        "definite Hessian into a gradient step: sqpmethod hits max_iter on every cold OCP-1 "
+        "and on OCP-3, and each such solve silently falls back to IPOPT"
+    ),
+)
+def test_sqp_solves_the_nominal_reference_without_ipopt_fallback(monkeypatch):
+    used: list[tuple[str, str]] = []
+    solve = Ocp.solve
+
+    def recording(self, *args, **kw):
+        sol = solve(self, *args, **kw)
+        used.append((sol.problem, sol.solver))
+        return sol
+
+    monkeypatch.setattr(Ocp, "solve", recording)
+    scenario = sc.load(PAPER)
+    scenario = sc.loads(scenario.text.replace('plant = "reference-perturbed"\n', ""))
+    simulate(scenario, ticks=12)
+    assert used
+    assert Counter(s for _, s in used) == Counter({"sqp": len(used)}), Counter(used)
+
+
+# ------------------------------------------------------------------ command line
+
+
+def test_simulate_csv_matches_the_dynamics_and_V():
+    proc = subprocess.run(
+        [*ncs_command(), "simulate", str(PAPER), "--csv", "-"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    rows = list(csv.reader(io.StringIO(proc.stdout)))
+    assert rows[0] == ["loop", "t", "x0", "x1", "x2", "u0", "V", "status"]
+    body = rows[1:]
+    assert len(body) == 6 * 60
+    with PAPER.open("rb") as fh:
+        perturbed = {
+            lp["name"]: lp.get("plant") == "reference-perturbed" for lp in tomllib.load(fh)["loops"]
+        }
+    assert len(perturbed) == 6 and sum(perturbed.values()) == 3
+    by_loop: dict[str, list] = {}
+    for row in body:
+        assert len(row) == 8
+        by_loop.setdefault(row[0], []).append(
+            (
+                int(row[1]),
+                np.array([float(v) for v in row[2:5]]),
+                float(row[5]),
+                float(row[6]),
+                row[7],
+            )
+        )
+    assert set(by_loop) == set(perturbed)
+    for name, recs in by_loop.items():
+        assert [t for t, *_ in recs] == list(range(60))
+        for _t, x, u, v, status in recs:
+            assert np.isfinite(x).all() and math.isfinite(u) and math.isfinite(v)
+            assert v == pytest.approx(x @ P_REF @ x, rel=1e-12, abs=1e-15)
+            assert status in {"optimal", "buffer", "infeasible_tail"}
+        for (t, x, u, *_), (_, x_next, *_) in zip(recs, recs[1:], strict=False):
+            want = A_REF @ x + B_REF[:, 0] * u + (disturbance(t) if perturbed[name] else 0.0)
+            np.testing.assert_allclose(
+                x_next, want, rtol=1e-13, atol=1e-13, err_msg=f"{name} t={t}"
+            )
+    assert Counter(r[7] for r in body)["infeasible_tail"] == 7  # all from alg2-perturbed
+
+
+def certify_json(path: Path, *extra: str) -> dict:
+    proc = subprocess.run(
+        [*ncs_command(), "certify", str(path), "--json", *extra],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=ROOT,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
+def test_certify_json_paper_is_exact_with_smallest_M_3():
+    out = certify_json(PAPER)
+    assert set(out) == {"loops"}
+    names = [lp.name for lp in sc.load(PAPER).loops]
+    assert list(out["loops"]) == names
+    for entry in out["loops"].values():
+        assert entry["smallest_M"] == 3 and entry["method"] == "exact"
+        assert entry["c"] == 0.9 and entry["M"] == 6 and entry["certified_for_M"] is True
+        ratios = {int(k): v for k, v in entry["ratios"].items()}
+        assert ratios[1] > 0.9 and ratios[2] > 0.9 and ratios[3] <= 0.9
+
+
+def test_certify_json_with_input_bounds_is_sampled(tmp_path):
+    text = PAPER.read_text(encoding="utf-8")
+    head, first, *_ = text.split("[[loops]]")
+    path = tmp_path / "bounded.toml"
+    path.write_text(
+        f"{head}[[loops]]{first.rstrip()}\nu_min = [-5.0]\nu_max = [5.0]\n", encoding="utf-8"
+    )
+    out = certify_json(path, "--samples", "16")
+    (entry,) = out["loops"].values()
+    assert entry["method"] == "sampled" and entry["samples"] == 16
+    assert entry["smallest_M"] == 3  # bounds cannot make it smaller than the exact 3
+    fractions = {int(k): v for k, v in entry["feasible_fraction"].items()}
+    assert fractions[3] == 1.0 and fractions[1] < 1.0 and fractions[2] < 1.0
