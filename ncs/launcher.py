@@ -142,20 +142,14 @@ def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: 
            tick_period: float | None = None, connect: str | None = None, group: bool = False,
            run_id: str | None = None, zenoh_config: str | None = None,
            timeout_s: float = 600.0, progress: bool = False,
-           env: dict[str, str] | None = None) -> RunReport:
+           env: dict[str, str] | None = None, port: int | None = None) -> RunReport:
+    """Run ``scenario`` as processes; ``port``: the hub's port on 127.0.0.1 (default: free)."""
     run_id = keys.check_run_id(run_id or keys.new_run_id())
     ticks = ticks or scenario.run.ticks
     mode = mode or scenario.run.mode
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    if connect:
-        hub_net = NetConfig(connect=(connect,), listen=(), mode="client")
-        node_net = hub_net
-    else:
-        port = free_port()
-        hub = f"tcp/127.0.0.1:{port}"
-        hub_net = NetConfig(listen=(hub,))
-        node_net = NetConfig(connect=(hub,))
+    session, node_net = _open_hub(connect, port, zenoh_config)
     kids = plan(scenario, run_id=run_id, net=node_net, out=out, ticks=ticks, mode=mode,
                 tick_period=tick_period, group=group, zenoh_config=zenoh_config)
     t_start = time.monotonic()
@@ -179,7 +173,7 @@ def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: 
     child_env = dict(os.environ, **(env or {}))
     child_env.setdefault("PYTHONUNBUFFERED", "1")
     rc, message = 0, ""
-    with open_session(hub_net, config_file=zenoh_config) as session:
+    with session:
         sub = session.declare_subscriber(keys.tick(run_id), on_tick)
         try:
             for k in kids:
@@ -206,6 +200,28 @@ def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: 
     return RunReport(out=out, run_id=run_id, returncode=rc, ticks_seen=ticks_seen[0] + 1,
                      wall_s=wall - startup if first_tick[0] else wall, startup_s=startup,
                      children=codes, message=message)
+
+
+def _open_hub(connect: str | None, port: int | None, zenoh_config: str | None):
+    """The launcher's own session and the network settings of its children.
+
+    With a router (``connect``) everybody is a client of it. Otherwise the launcher listens
+    on 127.0.0.1 and the children connect to it; a free port can be taken by someone else
+    between choosing and binding it, so that is retried with another port.
+    """
+    if connect:
+        net = NetConfig(connect=(connect,), listen=(), mode="client")
+        return open_session(net, config_file=zenoh_config), net
+    for attempt in range(5):
+        hub = f"tcp/127.0.0.1:{port or free_port()}"
+        try:
+            session = open_session(NetConfig(listen=(hub,)), config_file=zenoh_config)
+        except ConfigError:
+            if port or attempt == 4:
+                raise
+            continue
+        return session, NetConfig(connect=(hub,))
+    raise AssertionError("unreachable")
 
 
 def _supervise(kids: list[Child], *, timeout_s: float) -> tuple[int, str]:

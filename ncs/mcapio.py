@@ -46,6 +46,7 @@ log = logging.getLogger(__name__)
 
 MAGIC = b"\x89MCAP0\r\n"
 SCHEMA_ENCODING = "protobuf"
+RAW_ENCODING = "application/octet-stream"  # schema-less channel for invalid payloads
 MESSAGE_ENCODING = "protobuf"
 PROFILE = ""  # no ROS profile: plain protobuf
 LIBRARY = f"ncs-cosim; {LIBRARY_IDENTIFIER}"
@@ -113,6 +114,13 @@ class RecordingWriter:
                     f"{self.name}: topic {topic!r} carries {entry[1]}, not {schema_name}"
                 )
             return entry[0]
+        if schema_name == "":  # raw bytes that are no valid message: kept without a schema
+            channel_id = self._writer.register_channel(
+                topic=topic, message_encoding=RAW_ENCODING, schema_id=0
+            )
+            self._channels[topic] = (channel_id, schema_name)
+            self._counts[topic] = 0
+            return channel_id
         if schema_name not in messages.MESSAGE_TYPES:
             raise ProtocolError(f"{self.name}: unknown schema {schema_name!r} for {topic!r}")
         schema_id = self._schema_ids.get(schema_name)

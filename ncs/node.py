@@ -19,6 +19,8 @@ import time
 from collections import Counter
 from typing import Any
 
+import zenoh
+
 from ncs.net import NetConfig, open_session
 from schemas import keys
 from schemas.errors import ProtocolError
@@ -80,7 +82,9 @@ class Node:
     def publish(self, key: str, msg: Any) -> None:
         pub = self._pubs.get(key)
         if pub is None:
-            pub = self._pubs[key] = self.session.declare_publisher(key)
+            # BLOCK, not the default DROP: a full queue must slow us down, never lose a message
+            pub = self._pubs[key] = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK)
         data = encode(msg)
         with self._lock:
             pub.put(data)
@@ -90,7 +94,8 @@ class Node:
         msg = NodeStatus(node=self.node, role=self.role, state=state, stamp_ns=time.time_ns(),
                          published=dict(self.published), protocol_errors=self.protocol_errors,
                          detail=detail, pid=os.getpid())
-        self.session.put(keys.node_status(self.run_id, self.node), encode(msg))
+        self.session.put(keys.node_status(self.run_id, self.node), encode(msg),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     def token(self, node: str | None = None) -> None:
         """Declare this node (or one of its loops) alive: ``ncs/<run>/alive/<node>``."""

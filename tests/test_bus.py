@@ -1,0 +1,340 @@
+"""Co-simulation over Zenoh with real processes (spec §5), read back from the MCAP.
+
+Every test here starts real processes (scheduler, recorder, one plant and
+one controller per loop) talking over Zenoh on 127.0.0.1 with scouting off.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from busutil import ROOT, by_loop, export_csv, messages, simulate_csv
+from ncs.launcher import launch
+from ncs.mcapio import open_recording
+from ncs.net import NetConfig, free_port, open_session
+from schemas import keys
+from schemas import scenario as sc
+from schemas.messages import (
+    ChannelEventKind,
+    InputSource,
+    NodeState,
+    NodeStatus,
+    ReplyKind,
+)
+
+pytestmark = pytest.mark.integration
+
+RR_LOOP = """
+[[loops]]
+name = "{name}"
+model = "reference"
+x0 = {x0}
+P = [[1.0, 0.0, 0.25], [0.0, 1.0, 0.25], [0.25, 0.25, 1.0]]
+c = 0.9
+algorithm = {alg}
+M = {M}
+N = {N}
+"""
+
+
+def scenario_file(tmp_path: Path, head: str, loops: list[dict], name="s.toml") -> Path:
+    body = head + "".join(RR_LOOP.format(**{"alg": 1, "M": 3, "N": 3, "x0": "[-1.0, 1.0, 1.0]", **lp})
+                          for lp in loops)
+    p = tmp_path / name
+    p.write_text(body)
+    return p
+
+
+def run(path: Path, out: Path, **kw):
+    rep = launch(sc.load(path), out=out, timeout_s=120, **kw)
+    assert rep.returncode == 0, rep.message
+    return rep
+
+
+@pytest.mark.parametrize("name,ticks", [("paper.toml", 60), ("round-robin.toml", 60)])
+def test_lockstep_export_equals_simulate(tmp_path, name, ticks):
+    path = ROOT / "scenarios" / name
+    rep = run(path, tmp_path / "run.mcap", ticks=ticks)
+    kids = [k for k in rep.children if k.startswith(("plant/", "controller/"))]
+    assert len(kids) == 2 * len(sc.load(path).loops)  # each node in its own process
+    bus = export_csv(rep.out)
+    ref = simulate_csv(path, ticks)
+    assert bus.count("\n") == ticks * len(sc.load(path).loops) + 1
+    assert bus == ref  # byte for byte: same floats, so certainly within 1e-9
+
+
+def test_round_robin_grants_and_one_sequence_per_block(tmp_path):
+    rep = run(ROOT / "scenarios" / "round-robin.toml", tmp_path / "rr.mcap", ticks=30)
+    ticks = [m for _, m in messages(rep.out, "/clock/tick")]
+    assert [t.t for t in ticks] == list(range(30))
+    period = 3
+    for k in range(10):  # each loop exactly once per period
+        granted = Counter(i for t in ticks[k * period:(k + 1) * period] for i in t.granted)
+        assert granted == Counter({0: 1, 1: 1, 2: 1})
+    replies = by_loop(rep.out, "/reply")
+    for i, name in enumerate(["loop-a", "loop-b", "loop-c"]):
+        seqs = [r for r in replies[name] if r.kind == ReplyKind.SEQUENCE]
+        assert [r.t for r in seqs] == list(range(i, 30, 3))  # one per block of M = 3
+        assert all(r.sequence.steps == 3 for r in seqs)
+    states = by_loop(rep.out, "/state")
+    for i, name in enumerate(["loop-a", "loop-b", "loop-c"]):
+        under = [s.t for s in states[name]
+                 if s.source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD)]
+        assert under == list(range(i))  # only before the first grant
+
+
+def test_idle_slots_and_capacity(tmp_path):
+    head = """
+[run]
+ticks = 12
+[channel]
+schedule = "table"
+capacity = 2
+slots = [["a", "b"], [], ["c"], []]
+"""
+    path = scenario_file(tmp_path, head, [{"name": "a", "M": 4}, {"name": "b", "M": 4},
+                                          {"name": "c", "M": 4, "x0": "[0.5, 0.0, -0.5]"}])
+    rep = run(path, tmp_path / "idle.mcap")
+    ticks = [m for _, m in messages(rep.out, "/clock/tick")]
+    assert [tuple(t.granted) for t in ticks[:4]] == [(0, 1), (), (2,), ()]
+    idle = [m.t for _, m in messages(rep.out, "/channel/event")
+            if m.kind == ChannelEventKind.IDLE_SLOT]
+    assert idle == [1, 3, 5, 7, 9, 11]
+    meas = by_loop(rep.out, "/measurement")
+    assert [m.t for m in meas["a"]] == [m.t for m in meas["b"]] == [0, 4, 8]
+    assert [m.t for m in meas["c"]] == [2, 6, 10]
+    assert export_csv(rep.out) == simulate_csv(path)
+
+
+def test_impairments_recorded_are_what_the_plant_saw(tmp_path):
+    head = """
+[run]
+ticks = 40
+seed = 3
+[channel]
+schedule = "all"
+drop_probability = 0.2
+delay_probability = 0.4
+delay_ticks = 2
+"""
+    path = scenario_file(tmp_path, head, [{"name": "a", "alg": 3, "M": 1, "N": 4},
+                                          {"name": "b", "alg": 3, "M": 1, "N": 4,
+                                           "x0": "[0.5, 0.0, -0.5]"}])
+    rep = run(path, tmp_path / "imp.mcap")
+    events = [m for _, m in messages(rep.out, "/channel/event")]
+    drops = {(e.loop, e.t) for e in events if e.kind == ChannelEventKind.DROP}
+    delays = {(e.loop, e.t): e.delay_ticks for e in events if e.kind == ChannelEventKind.DELAY}
+    stale = [e for e in events if e.kind == ChannelEventKind.STALE_SEQUENCE]
+    assert drops and delays and stale  # the seed gives all three kinds
+    applies = [m for _, m in messages(rep.out, "/channel/apply")]
+    delivered = {(d.loop, d.t_sent): a.t for a in applies for d in a.deliveries}
+    for key in drops:
+        assert key not in delivered  # a dropped sequence never reaches the plant
+    for (loop, t), d in delays.items():
+        if t + d < 40:  # due after the last tick: never delivered
+            assert delivered[(loop, t)] == t + d  # a delayed one arrives d ticks later
+    for (loop, t), at in delivered.items():
+        if (loop, t) not in delays:
+            assert at == t
+    # the plant applies the delayed sequence from the element of the current tick,
+    # and an older sequence never replaces a newer one
+    replies = {(r.loop, r.t): r.sequence for _, r in messages(rep.out, "/reply")}
+    states = by_loop(rep.out, "/state")
+    for li, name in enumerate(["a", "b"]):
+        newest = None
+        for s in states[name]:
+            arriving = [d for (lp, ts), at in delivered.items() if lp == li and at == s.t
+                        for d in [ts]]
+            for ts in sorted(arriving):
+                if newest is None or ts > newest:
+                    newest = ts
+            if newest is None or s.t - newest >= replies[(li, newest)].steps:
+                assert s.source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD)
+                continue
+            seq = replies[(li, newest)]
+            assert s.seq_t0 == newest
+            np.testing.assert_array_equal(s.u, seq.row(s.t - seq.t0))
+    assert export_csv(rep.out) == simulate_csv(path)  # seeded: the same fates in-process
+
+
+def test_nothing_lost_counts_match_node_counters(tmp_path):
+    rep = run(ROOT / "scenarios" / "round-robin.toml", tmp_path / "c.mcap", ticks=50)
+    assert_counts_complete(rep.out)
+    meta = open_recording(rep.out).metadata()
+    assert meta["recorder"]["count_check"] == "ok"
+    assert meta["run"]["kind"] == "bus" and meta["scenario"]["toml"].startswith("# Three loops")
+
+
+def assert_counts_complete(path: Path) -> None:
+    """Independently of the recorder: per topic, recorded >= what final statuses claim."""
+    rec = open_recording(path)
+    counts = rec.summary_counts()
+    finals = {}
+    for _, m in messages(path):
+        if isinstance(m, NodeStatus) and m.state in (NodeState.DONE, NodeState.FAILED):
+            finals[m.node] = m
+    roles = {m.role for m in finals.values()}
+    assert {"scheduler", "plant", "controller"} <= roles
+    claimed = Counter()
+    for m in finals.values():
+        claimed.update(m.published)
+    assert claimed
+    for topic, n in claimed.items():
+        assert counts.get(topic, 0) == n, topic
+
+
+def test_garbled_payload_rejected_counted_and_run_goes_on(tmp_path):
+    port = free_port()
+    run_id = keys.new_run_id()
+    path = ROOT / "scenarios" / "round-robin.toml"
+    done = threading.Event()
+
+    def garble() -> None:
+        with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+            alive = keys.liveliness(run_id, "controller/loop-b")
+            deadline = time.monotonic() + 60
+            while not done.is_set() and time.monotonic() < deadline:  # until it listens
+                if any(r.ok is not None for r in s.liveliness().get(alive, timeout=1.0)):
+                    break
+                time.sleep(0.05)
+            for _ in range(5):
+                s.put(keys.measurement(run_id, "loop-b"), b"\xff\x00garbage\x13")
+                time.sleep(0.05)
+
+    th = threading.Thread(target=garble, daemon=True)
+    th.start()
+    try:
+        rep = launch(sc.load(path), out=tmp_path / "g.mcap", ticks=600, port=port,
+                     run_id=run_id, timeout_s=120)
+    finally:
+        done.set()
+        th.join(10)
+    assert rep.returncode == 0, rep.message
+    assert rep.ticks_seen == 600
+    msgs = messages(rep.out)
+    errors = [m for _, m in msgs if getattr(m, "kind", None) == ChannelEventKind.PROTOCOL_ERROR]
+    assert errors and "controller/loop-b" in errors[0].detail
+    finals = [m for _, m in msgs if isinstance(m, NodeStatus) and m.node == "controller/loop-b"
+              and m.state == NodeState.DONE]
+    assert finals and finals[-1].protocol_errors == len(errors)
+    invalid = open_recording(rep.out).summary_counts()[keys.measurement(run_id, "loop-b")
+                                                      + "/_invalid"]
+    assert invalid >= len(errors)  # the recorder kept the raw garbage too
+    assert export_csv(rep.out) == simulate_csv(path, 600)  # and the loops were unaffected
+
+
+def test_scenario_error_stops_before_any_process(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(RR_LOOP.format(name="a", x0="[1.0]", alg=1, M=3, N=3))
+    out = tmp_path / "never.mcap"
+    r = subprocess.run([sys.executable, "-m", "ncs.cli", "run", str(bad), "--out", str(out)],
+                       capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert r.returncode == 2
+    assert "x0: expected 3 entries, got 1" in r.stderr
+    assert not out.exists()
+
+
+def test_two_runs_at_once_do_not_mix(tmp_path):
+    path = ROOT / "scenarios" / "round-robin.toml"
+    reps = {}
+
+    def go(tag: str) -> None:
+        reps[tag] = launch(sc.load(path), out=tmp_path / f"{tag}.mcap", ticks=40, timeout_s=120)
+
+    threads = [threading.Thread(target=go, args=(t,)) for t in ("one", "two")]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(150)
+    assert {t: r.returncode for t, r in reps.items()} == {"one": 0, "two": 0}
+    for tag, rep in reps.items():
+        topics = open_recording(rep.out).summary_counts()
+        assert all(t.startswith(f"ncs/{rep.run_id}/") for t in topics), tag
+        assert export_csv(rep.out) == simulate_csv(path, 40)
+
+
+def _ncs_run(tmp_path: Path, *args: str) -> tuple[subprocess.Popen, Path]:
+    out = tmp_path / "long.mcap"
+    p = subprocess.Popen([sys.executable, "-m", "ncs.cli", "run",
+                          str(ROOT / "scenarios" / "round-robin.toml"), "--out", str(out),
+                          "--no-progress", *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    return p, out
+
+
+def _wait_for_ticks(out: Path, proc: subprocess.Popen, timeout: float = 60) -> None:
+    """Until the recording file has grown past its header (the run is ticking)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if out.exists() and out.stat().st_size > 200_000:
+            return
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.1)
+    raise AssertionError("run did not start ticking")
+
+
+def _child_pid(pattern: str) -> int:
+    r = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True)
+    pids = [int(p) for p in r.stdout.split()]
+    assert pids, pattern
+    return pids[0]
+
+
+def test_killing_a_controller_ends_the_run_naming_it(tmp_path):
+    run_id = keys.new_run_id()
+    proc, out = _ncs_run(tmp_path, "--ticks", "1000000", "--run-id", run_id)
+    try:
+        _wait_for_ticks(out, proc)
+        os.kill(_child_pid(f"controller_node.*{run_id}.*loop-b"), signal.SIGKILL)
+        t0 = time.monotonic()
+        _, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1
+    assert "controller/loop-b" in err and "SIGKILL" in err
+    assert took < 15
+    rec = open_recording(out)  # finalised by the recorder: readable with its summary
+    assert not rec.truncated
+    stops = [m for _, m in messages(out, "/run/stop")]
+    assert stops and stops[0].reason == "failed" and "controller/loop-b" in stops[0].detail
+
+
+def test_ctrl_c_finalises_and_loses_nothing(tmp_path):
+    proc, out = _ncs_run(tmp_path, "--ticks", "1000000")
+    try:
+        _wait_for_ticks(out, proc)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=40)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    rec = open_recording(out)
+    assert not rec.truncated
+    assert rec.metadata()["recorder"]["count_check"] == "ok"
+    assert_counts_complete(out)
+
+
+def test_realtime_mode_runs_and_counts_deadlines(tmp_path):
+    rep = run(ROOT / "scenarios" / "round-robin.toml", tmp_path / "rt.mcap", ticks=100,
+              mode="realtime", tick_period=0.01)
+    assert rep.ticks_seen == 100
+    assert 0.9 <= rep.wall_s <= 5.0  # paced: 100 ticks of 10 ms
+    meta = open_recording(rep.out).metadata()
+    assert meta["run"]["mode"] == "realtime" and meta["recorder"]["count_check"] == "ok"
+    ticks = [m for _, m in messages(rep.out, "/clock/tick")]
+    gaps = np.diff([t.stamp_ns for t in ticks]) / 1e6
+    assert np.median(gaps) == pytest.approx(10.0, abs=1.5)
