@@ -46,7 +46,7 @@ FEAS_TOL = 1e-7  # constraint violation accepted as feasible
 _SQP_OPTS = {
     "qpsol": "qrqp",
     "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
-    "convexify_strategy": "regularize",
+    "convexify_strategy": "eigen-clip",
     "max_iter": 100,
     "tol_pr": 1e-8,
     "tol_du": 1e-8,

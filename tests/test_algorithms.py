@@ -285,14 +285,6 @@ def test_sqp_and_ipopt_give_the_same_trajectories(paper, paper_ipopt):
     ]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason=(
-        "controller_node/ocp.py _SQP_OPTS convexify_strategy='regularize' turns the positive "
-        "definite Hessian into a gradient step: sqpmethod hits max_iter on every cold OCP-1 "
-        "and on OCP-3, and each such solve silently falls back to IPOPT"
-    ),
-)
 def test_sqp_solves_the_nominal_reference_without_ipopt_fallback(monkeypatch):
     used: list[tuple[str, str]] = []
     solve = Ocp.solve

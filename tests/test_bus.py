@@ -199,6 +199,8 @@ def test_garbled_payload_rejected_counted_and_run_goes_on(tmp_path):
     path = ROOT / "scenarios" / "round-robin.toml"
     done = threading.Event()
 
+    # The garbling peer joins before the run's nodes start: a peer that joins a peer-mode run
+    # mid-way can cost the recorder messages while routes are rebuilt (seen: 2 of 8 events).
     def garble() -> None:
         with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
             alive = keys.liveliness(run_id, "controller/loop-b")
