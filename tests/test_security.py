@@ -117,6 +117,15 @@ def test_a_default_session_listens_on_loopback_only() -> None:
     assert all(a.startswith("127.0.0.1:") for a in new), new
 
 
+def test_a_peer_without_listen_endpoints_does_not_listen_beyond_loopback() -> None:
+    """``NetConfig(listen=())`` in peer mode: no endpoint, or loopback -- never Zenoh's own
+    peer default ``tcp/[::]:0`` (every interface)."""
+    before = _listening_addresses_of_this_process()
+    with open_session(NetConfig(listen=())):
+        new = _listening_addresses_of_this_process() - before
+    assert all(a.startswith("127.0.0.1:") for a in new), new
+
+
 # ----------------------------------------------------------------------------- auth
 
 
