@@ -1,0 +1,448 @@
+"""``ncs inspect``: numbers checked against an independent reading of the raw MCAP.
+
+The oracle reads the file with the ``mcap`` library's own reader, decodes every message
+into the ``schemas.messages`` dataclasses (not the raw-protobuf fast path under test),
+takes M from the scenario TOML with ``tomllib`` and computes percentiles with
+``statistics.quantiles(method="inclusive")`` (the same definition as numpy's default).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tomllib
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap.records import Channel, Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from ncs import cli
+from ncs.inspect import FORMAT, inspect_recording, parse_window
+from ncs.mcapio import RecordingWriter
+from schemas import keys
+from schemas.messages import (
+    ChannelEventKind,
+    ControllerReply,
+    InputSource,
+    ReplyKind,
+    SolveStatus,
+    decode,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+NCS = Path(sys.executable).with_name("ncs")
+IMPAIRMENTS = "drop_probability = 0.2\ndelay_probability = 0.3\ndelay_ticks = 1\n"
+
+
+def lossy_scenario(src: Path, dest: Path) -> Path:
+    """``src`` with drops and delays added to its [channel] table."""
+    text = src.read_text(encoding="utf-8").replace("[channel]\n", "[channel]\n" + IMPAIRMENTS, 1)
+    assert IMPAIRMENTS in text
+    dest.write_text(text, encoding="utf-8")
+    return dest
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory) -> Path:
+    """In-process recording of the paper's six loops with drops and delays (36 ticks)."""
+    d = tmp_path_factory.mktemp("sim")
+    scen = lossy_scenario(ROOT / "scenarios" / "paper.toml", d / "paper-lossy.toml")
+    out = d / "paper-lossy.mcap"
+    assert (
+        cli.main(["simulate", str(scen), "--ticks", "36", "--out", str(out), "--no-progress"]) == 0
+    )
+    return out
+
+
+@pytest.fixture(scope="module")
+def chunked_run(sim_run, tmp_path_factory) -> Path:
+    """The same messages and metadata rewritten in 8 KiB chunks, as a long run's file is."""
+    out = tmp_path_factory.mktemp("chunked") / "paper-lossy-chunked.mcap"
+    with open(sim_run, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    with RecordingWriter(out, metadata=meta, chunk_size=8 * 1024) as w:
+        for topic, schema, log_time, data in raw_messages(sim_run):
+            w.write(topic, schema, data, log_time_ns=log_time)
+    return out
+
+
+def run_json(capsys, *argv: str) -> dict:
+    capsys.readouterr()
+    assert cli.main(["inspect", *argv, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+# --------------------------------------------------------------------------- the oracle
+
+
+def raw_messages(path: Path):
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            yield channel.topic, schema.name, message.log_time, message.data
+
+
+def quantiles(values: list[float]) -> dict:
+    if not values:
+        return {"p50": None, "p95": None, "max": None}
+    if len(values) == 1:
+        return {"p50": values[0], "p95": values[0], "max": values[0]}
+    q = statistics.quantiles(values, n=100, method="inclusive")
+    return {"p50": q[49], "p95": q[94], "max": max(values)}
+
+
+def expected(path: Path, window: tuple[int | None, int | None] | None = None) -> dict:
+    """The report's numbers, computed from the raw messages."""
+    with open(path, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    spec = tomllib.loads(meta["scenario"]["toml"])
+    M = {lp["name"]: lp["M"] for lp in spec["loops"]}
+    topics: Counter[str] = Counter()
+    schemas: dict[str, str] = {}
+    states, replies = defaultdict(list), defaultdict(list)
+    events, ticks = [], []
+    names: list[str] = []
+    first, last = None, None
+    for topic, schema, log_time, data in raw_messages(path):
+        topics[topic] += 1
+        schemas[topic] = schema
+        first = log_time if first is None else min(first, log_time)
+        last = log_time if last is None else max(last, log_time)
+        msg = decode(schema, data)
+        kind, loop = keys.parse(topic)[1:]
+        if kind == "state":
+            states[loop].append(msg)
+        elif kind == "reply":
+            replies[loop].append(msg)
+        elif kind == "channel_event":
+            events.append(msg)
+        elif kind == "tick":
+            ticks.append(msg)
+        elif kind == "run_start":
+            names = list(msg.loops)
+    loops = {}
+    for i, name in enumerate(names):
+        sts = states[name]
+        start, end = window if window is not None else (M[name], None)
+        start = start or 0
+        in_win = [s for s in sts if s.t >= start and (end is None or s.t < end)]
+        mine = [e for e in events if e.loop == i]
+        rps: list[ControllerReply] = replies[name]
+        solved = [r for r in rps if r.stats is not None]
+        late = [
+            e.lateness_ns / 1e6
+            for e in mine
+            if e.kind is ChannelEventKind.DEADLINE_MISS and e.lateness_ns > 0
+        ]
+        loops[name] = {
+            "index": i,
+            "M": M[name],
+            "states": len(sts),
+            "grants": sum(i in tk.granted for tk in ticks),
+            "grants_used": sum(r.kind is ReplyKind.SEQUENCE for r in rps),
+            "grants_idle": sum(r.kind is ReplyKind.UNUSED_GRANT for r in rps),
+            "sequences_sent": sum(r.kind is ReplyKind.SEQUENCE for r in rps),
+            "dropped": sum(e.kind is ChannelEventKind.DROP for e in mine),
+            "delayed": sum(e.kind is ChannelEventKind.DELAY for e in mine),
+            "underruns": sum(
+                s.source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD) for s in sts
+            ),
+            "solves": len(solved),
+            "infeasible_solves": sum(r.stats.status is not SolveStatus.OPTIMAL for r in solved),
+            "solver_time_ms": quantiles([r.stats.solve_time_ns / 1e6 for r in solved]),
+            "max_abs_x": [max(abs(s.x[j]) for s in in_win) for j in range(len(sts[0].x))]
+            if in_win
+            else [],
+            "cost": sum(s.v for s in sts),
+            "cost_in_window": sum(s.v for s in in_win),
+            "final_v": max(sts, key=lambda s: s.t).v,
+            "deadline_misses": sum(e.kind is ChannelEventKind.DEADLINE_MISS for e in mine),
+            "lateness_ms": quantiles(late),
+        }
+    return {
+        "ticks": len(ticks),
+        "messages": sum(topics.values()),
+        "topics": {t: {"count": n, "schema": schemas[t]} for t, n in topics.items()},
+        "idle_slots": sum(e.kind is ChannelEventKind.IDLE_SLOT for e in events),
+        "events": Counter(e.kind.name for e in events),
+        "wall_duration_s": (last - first) / 1e9,
+        "loops": loops,
+    }
+
+
+def check_against_oracle(report: dict, want: dict) -> None:
+    assert report["format"] == FORMAT
+    assert report["ticks"] == want["ticks"]
+    assert report["messages"] == want["messages"]
+    assert set(report["topics"]) == set(want["topics"])
+    for topic, t in want["topics"].items():
+        got = report["topics"][topic]
+        assert got["count"] == t["count"], topic
+        assert got["schema"] == t["schema"]
+        assert got["encoding"] == "protobuf"
+        assert got["rate_hz"] == pytest.approx(t["count"] / want["wall_duration_s"])
+    assert report["wall_duration_s"] == pytest.approx(want["wall_duration_s"])
+    assert report["channel"]["idle_slots"] == want["idle_slots"]
+    assert {k: v for k, v in report["channel"]["events"].items() if v} == dict(want["events"])
+    assert list(report["loops"]) == list(want["loops"])
+    for name, lw in want["loops"].items():
+        got = report["loops"][name]
+        for key, value in lw.items():
+            if isinstance(value, dict):
+                for q, v in value.items():
+                    assert got[key][q] == (None if v is None else pytest.approx(v, rel=1e-9)), (
+                        name,
+                        key,
+                        q,
+                    )
+            elif isinstance(value, float):
+                assert got[key] == pytest.approx(value, rel=1e-12), (name, key)
+            elif isinstance(value, list):
+                assert got[key] == pytest.approx(value, rel=1e-12), (name, key)
+            else:
+                assert got[key] == value, (name, key)
+
+
+# --------------------------------------------------------------------------- in-process run
+
+
+def test_json_matches_raw_messages(sim_run, capsys):
+    report = run_json(capsys, str(sim_run))
+    want = expected(sim_run)
+    check_against_oracle(report, want)
+    # the recording exercises what it is meant to
+    loops = want["loops"].values()
+    assert sum(lp["dropped"] for lp in loops) > 0
+    assert sum(lp["delayed"] for lp in loops) > 0
+    assert sum(lp["grants_idle"] for lp in loops) > 0
+    assert sum(lp["underruns"] for lp in loops) > 0
+    assert sum(lp["infeasible_solves"] for lp in loops) > 0
+    assert report["file"]["truncated"] is False and report["file"]["warnings"] == []
+    assert report["file"]["compression"] == ["zstd"]
+    assert report["file"]["size_bytes"] == sim_run.stat().st_size
+    assert report["mode"] == "lockstep" and report["kind"] == "in-process"
+    assert report["ticks_done"] == report["ticks"] == 36
+    assert report["versions"]["rerun-sdk"] == "0.41.0"
+    lp = report["loops"]["alg3-nominal"]
+    assert (lp["algorithm"], lp["M"], lp["N"], lp["c"]) == (3, 6, 6, 0.9)
+    assert lp["window"] == {"start_tick": 6, "end_tick": None}
+
+
+def test_window_limits_max_abs_x(sim_run, capsys):
+    report = run_json(capsys, str(sim_run), "--window", "10:30")
+    want = expected(sim_run, window=(10, 30))
+    for name, lw in want["loops"].items():
+        got = report["loops"][name]
+        assert got["window"] == {"start_tick": 10, "end_tick": 30}
+        assert got["max_abs_x"] == pytest.approx(lw["max_abs_x"], rel=1e-12)
+        assert got["cost_in_window"] == pytest.approx(lw["cost_in_window"], rel=1e-12)
+        assert got["cost"] == pytest.approx(lw["cost"], rel=1e-12)  # the whole run, always
+    open_end = run_json(capsys, str(sim_run), "--window", "20:")
+    assert open_end["loops"]["alg1-nominal"]["window"] == {"start_tick": 20, "end_tick": None}
+
+
+@pytest.mark.parametrize("text", ["5", "a:b", "9:3", "4:4", "-1:3"])
+def test_bad_window_is_a_usage_error(text, sim_run, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["inspect", str(sim_run), "--window", text])
+    assert exc.value.code == 2
+    with pytest.raises(Exception):  # noqa: B017 - argparse's own error type
+        parse_window(text)
+
+
+def test_text_summary(sim_run, capsys):
+    capsys.readouterr()
+    assert cli.main(["inspect", str(sim_run)]) == 0
+    out = capsys.readouterr().out
+    assert "Run id:" in out and "sim (in-process)" in out
+    assert "Topics: 23" in out and "ncs/sim/loop/alg2-perturbed/state" in out
+    assert "Loop alg2-perturbed (index 3): algorithm 2, M 6" in out
+    assert "infeasible" in out and "solver time p50" in out
+    assert "WARNING" not in out
+
+
+def test_invalid_and_undecodable_messages_are_counted(sim_run, tmp_path, caplog):
+    out = tmp_path / "garbage.mcap"
+    with open(sim_run, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    state = "ncs/sim/loop/alg1-nominal/state"
+    with RecordingWriter(out, metadata=meta) as w:
+        for topic, schema, log_time, data in raw_messages(sim_run):
+            w.write(topic, schema, data, log_time_ns=log_time)
+        w.write(state + "/_invalid", "", b"\x00garbage", log_time_ns=log_time)  # as the recorder
+        w.write(state, "ncs.v1.PlantState", b"\xff\xff\xff", log_time_ns=log_time)
+    report = inspect_recording(out)
+    assert report["invalid_messages"] == 1
+    assert report["topics"][state + "/_invalid"]["schema"] == ""
+    assert report["topics"][state]["undecodable"] == 1
+    assert report["topics"][state]["count"] == 37
+    assert report["loops"]["alg1-nominal"]["states"] == 36
+    assert any("not valid" in r.getMessage() for r in caplog.records)
+
+
+# --------------------------------------------------------------------------- damaged files
+
+
+def cut(src: Path, dest: Path, fraction: float) -> Path:
+    data = src.read_bytes()
+    dest.write_bytes(data[: int(len(data) * fraction)])
+    return dest
+
+
+def intact_counts(path: Path) -> Counter[str]:
+    """Messages per topic before the first damage, by the mcap library's stream reader."""
+    counts: Counter[str] = Counter()
+    channels: dict[int, str] = {}
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, emit_chunks=True).records:
+                inner = (
+                    breakup_chunk(record, validate_crc=True)
+                    if isinstance(record, Chunk)
+                    else [record]
+                )
+                for r in inner:
+                    if isinstance(r, Channel):
+                        channels[r.id] = r.topic
+                    elif isinstance(r, Message):
+                        counts[channels[r.channel_id]] += 1
+        except Exception:
+            pass
+    return counts
+
+
+def test_chunked_copy_reads_the_same(sim_run, chunked_run):
+    a, b = inspect_recording(sim_run), inspect_recording(chunked_run)
+    assert a["loops"] == b["loops"] and a["topics"] == b["topics"]
+
+
+def test_truncated_file_is_read_as_far_as_intact(chunked_run, tmp_path, capsys, caplog):
+    short = cut(chunked_run, tmp_path / "cut.mcap", 0.7)
+    report = run_json(capsys, str(short))
+    f = report["file"]
+    assert f["truncated"] is True
+    assert any("stopped reading" in w for w in f["warnings"]), f["warnings"]
+    assert any("footer" in r.getMessage() for r in caplog.records)  # and logged to stderr
+    want = intact_counts(short)
+    assert 0 < sum(want.values()) < expected(chunked_run)["messages"]
+    assert {t: v["count"] for t, v in report["topics"].items()} == dict(want)
+    assert report["file"]["compression"] == ["zstd"]
+    assert all(v["encoding"] == "protobuf" for v in report["topics"].values())
+    assert report["ticks_done"] is None and report["stop_reason"] is None
+    for name, lp in report["loops"].items():  # the loop numbers cover what was read
+        assert lp["states"] == want.get(f"ncs/sim/loop/{name}/state", 0)
+    capsys.readouterr()
+    assert cli.main(["inspect", str(short)]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("WARNING: ") and "truncated" in text
+
+
+@pytest.mark.parametrize("fraction", [0.05, 0.3, 0.999])
+def test_any_cut_reads_without_error(sim_run, chunked_run, tmp_path, fraction):
+    short = cut(chunked_run, tmp_path / "cut.mcap", fraction)
+    report = inspect_recording(short)
+    assert report["file"]["truncated"] is True
+    assert report["messages"] == sum(intact_counts(short).values())
+    small = cut(sim_run, tmp_path / "cut-one-chunk.mcap", fraction)  # one chunk
+    assert inspect_recording(small)["messages"] == sum(intact_counts(small).values())
+
+
+def test_damaged_chunk_in_indexed_file_keeps_what_came_before(chunked_run, tmp_path):
+    data = bytearray(chunked_run.read_bytes())
+    with open(chunked_run, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    chunks = sorted(summary.chunk_indexes, key=lambda ci: ci.chunk_start_offset)
+    assert len(chunks) > 4
+    victim = chunks[len(chunks) // 2]
+    mid = victim.chunk_start_offset + victim.chunk_length // 2
+    data[mid : mid + 64] = bytes(64)
+    bad = tmp_path / "damaged.mcap"
+    bad.write_bytes(bytes(data))
+    report = inspect_recording(bad)
+    assert report["file"]["truncated"] is True
+    assert report["file"]["warnings"]
+    assert 0 < report["messages"] < expected(chunked_run)["messages"]
+    assert any("damaged" in w for w in report["file"]["warnings"])
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (b"", "empty"),
+        (os.urandom(4096), "not an MCAP file"),
+        (b"PK\x03\x04" + bytes(100), "not an MCAP file"),
+    ],
+)
+def test_not_mcap_is_exit_2(content, message, tmp_path, capsys):
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(content)
+    capsys.readouterr()
+    assert cli.main(["inspect", str(path), "--json"]) == 2
+    captured = capsys.readouterr()
+    assert message in captured.err and captured.out == ""
+
+
+def test_missing_file_is_exit_2(tmp_path, capsys):
+    assert cli.main(["inspect", str(tmp_path / "nope.mcap")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_magic_then_garbage_warns(tmp_path):
+    path = tmp_path / "garbage.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + os.urandom(2000))
+    report = inspect_recording(path)
+    assert report["file"]["truncated"] is True and report["file"]["warnings"]
+    assert report["messages"] == 0 and report["loops"] == {} and report["ticks"] == 0
+
+
+# --------------------------------------------------------------------------- real processes
+
+
+def ncs_run(scenario: Path, out: Path, *extra: str) -> Path:
+    proc = subprocess.run(
+        [str(NCS), "run", str(scenario), "--out", str(out), "--no-progress", *extra],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return out
+
+
+@pytest.mark.integration
+def test_bus_run_with_drops_and_delays(tmp_path, capsys):
+    scen = lossy_scenario(ROOT / "scenarios" / "round-robin.toml", tmp_path / "rr-lossy.toml")
+    rec = ncs_run(scen, tmp_path / "rr-lossy.mcap", "--ticks", "30")
+    report = run_json(capsys, str(rec))
+    want = expected(rec)
+    check_against_oracle(report, want)
+    assert report["kind"] == "bus" and report["stop_reason"] == "completed"
+    assert sum(lp["dropped"] + lp["delayed"] for lp in want["loops"].values()) > 0
+    assert any(t.endswith("/node/scheduler") for t in report["topics"])
+
+
+@pytest.mark.integration
+def test_realtime_run_reports_deadline_misses(tmp_path, capsys):
+    rec = ncs_run(
+        ROOT / "scenarios" / "round-robin.toml",
+        tmp_path / "rt.mcap",
+        "--ticks",
+        "20",
+        "--mode",
+        "realtime",
+        "--tick-period",
+        "0.01",
+    )
+    report = run_json(capsys, str(rec))
+    want = expected(rec)
+    check_against_oracle(report, want)
+    assert report["mode"] == "realtime"
+    capsys.readouterr()
+    assert cli.main(["inspect", str(rec)]) == 0
+    assert "deadlines" in capsys.readouterr().out
