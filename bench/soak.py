@@ -1,0 +1,311 @@
+"""Soak: a long real-time run (20 000 ticks at 1 kHz, three loops); misses, lateness, memory.
+
+``python -m bench soak [--ticks N] [--tick-period S]`` (or ``python -m bench.soak``).
+
+The run is ``ncs.launcher.launch`` of scenarios/round-robin.toml in real time, the launcher's
+hub on a loopback port this benchmark connects an observer session to. The observer learns
+every node's pid from its ``NodeStatus`` and samples ``VmRSS`` (and ``VmHWM``, the peak) from
+``/proc/<pid>/status`` at the first tick and then every ``--sample-period`` seconds until the
+run stops: "start" is the first sample, "end" the last one before ``RunStop``.
+
+From the recording (MCAP), after the run:
+
+* deadline misses: the scheduler's ``DEADLINE_MISS`` channel events, by cause;
+* tick lateness: ``Tick.stamp_ns - (stamp of tick 0 + t * period)`` (how late each tick was
+  started; the scheduler sleeps until the tick's time, so this is the clock's jitter plus any
+  overrun of the previous tick);
+* reply latency: recorder time of a controller's reply minus its tick's stamp, against the
+  reply deadline (``deadline_fraction`` 0.5 of the period);
+* per-loop state latency: a plant's state minus its tick's stamp, against the tick's end.
+
+Percentiles are p50 / p95 / p99 / max in microseconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_SCENARIO = ROOT / "scenarios" / "round-robin.toml"
+DEADLINE_FRACTION = 0.5  # the scheduler's default --deadline-fraction
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
+    p.add_argument("--ticks", type=int, default=20_000, help="ticks (default 20000)")
+    p.add_argument("--tick-period", type=float, default=0.001, metavar="S",
+                   help="real-time tick period (default 0.001 s = 1 kHz)")
+    p.add_argument("--sample-period", type=float, default=1.0, metavar="S",
+                   help="RSS sampling period (default 1 s)")
+    p.add_argument("--out", type=Path, help="keep the recording here (default: a temp dir)")
+
+
+def _loadavg() -> float:
+    try:
+        return float(Path("/proc/loadavg").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return -1.0
+
+
+def _status_kib(pid: int) -> dict[str, int] | None:
+    try:
+        text = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    out = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key in ("VmRSS", "VmHWM"):
+            out[key] = int(value.split()[0])
+    return out
+
+
+class Observer:
+    """Pids from NodeStatus; RSS samples; the moment of tick 0 and of RunStop."""
+
+    def __init__(self, run_id: str, sample_period_s: float) -> None:
+        self.run_id, self.period = run_id, sample_period_s
+        self.pids: dict[str, int] = {}
+        self.first: dict[str, dict[str, int]] = {}
+        self.last: dict[str, dict[str, int]] = {}
+        self.started = threading.Event()
+        self.stopped = threading.Event()
+        self.lock = threading.Lock()
+
+    def on_status(self, sample) -> None:
+        from schemas.messages import NodeStatus, decode
+
+        try:
+            st = decode(NodeStatus, sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001 - not ours to judge here
+            return
+        with self.lock:
+            self.pids.setdefault(st.node, st.pid)
+
+    def on_tick(self, _sample) -> None:
+        if not self.started.is_set():
+            self.started.set()
+            self.sample()
+
+    def on_stop(self, _sample) -> None:
+        self.stopped.set()
+
+    def sample(self) -> None:
+        with self.lock:
+            pids = dict(self.pids)
+        for node, pid in pids.items():
+            st = _status_kib(pid)
+            if st is None:
+                continue
+            with self.lock:
+                self.first.setdefault(node, st)
+                self.last[node] = st
+
+    def sampler(self, done: threading.Event) -> None:
+        self.started.wait()
+        while not done.is_set() and not self.stopped.wait(self.period):
+            self.sample()
+
+
+def _pct(values) -> dict[str, float]:
+    a = np.asarray(list(values), dtype=float)
+    if a.size == 0:
+        return {"n": 0}
+    return {"n": int(a.size), "p50_us": round(float(np.percentile(a, 50)) / 1e3, 1),
+            "p95_us": round(float(np.percentile(a, 95)) / 1e3, 1),
+            "p99_us": round(float(np.percentile(a, 99)) / 1e3, 1),
+            "max_us": round(float(a.max()) / 1e3, 1)}
+
+
+def analyse(path: Path, run_id: str, period_ns: int) -> dict:
+    """Misses and latencies from a recording of a real-time run."""
+    from ncs.mcapio import open_recording
+    from schemas import keys
+    from schemas.messages import ChannelEvent, ChannelEventKind, Tick, decode
+
+    rec = open_recording(path)
+    tick_stamp: dict[int, int] = {}
+    for _tp, _s, _ns, data in rec.iter([keys.tick(run_id)], log_time_order=False):
+        tk = decode(Tick, data)
+        tick_stamp[tk.t] = tk.stamp_ns
+    t0 = tick_stamp[0]
+    lateness = [s - (t0 + t * period_ns) for t, s in tick_stamp.items()]
+    counts = rec.summary_counts()
+    reply_topics = [t for t in counts if t.endswith("/reply")]
+    state_topics = [t for t in counts if t.endswith("/state")]
+    replies, states = [], []
+    from schemas.messages import ControllerReply, PlantState
+
+    for _tp, _s, log_ns, data in rec.iter(reply_topics, log_time_order=False):
+        r = decode(ControllerReply, data)
+        if r.t in tick_stamp:
+            replies.append(log_ns - tick_stamp[r.t])
+    for _tp, _s, log_ns, data in rec.iter(state_topics, log_time_order=False):
+        st = decode(PlantState, data)
+        if st.t in tick_stamp:
+            states.append(log_ns - tick_stamp[st.t])
+    causes: Counter[str] = Counter()
+    by_loop: Counter[int] = Counter()
+    late_ns = []
+    for _tp, _s, _ns, data in rec.iter([keys.channel_event(run_id)], log_time_order=False):
+        ev = decode(ChannelEvent, data)
+        if ev.kind != ChannelEventKind.DEADLINE_MISS:
+            continue
+        by_loop[ev.loop] += 1
+        if "by the deadline" in ev.detail:
+            causes["no reply by the deadline"] += 1
+        elif "after the apply" in ev.detail:
+            causes["reply after the apply"] += 1
+        elif "arrived late" in ev.detail:
+            causes["reply late"] += 1
+        elif "did not report" in ev.detail:
+            causes["plant state after the tick"] += 1
+        else:
+            causes["other"] += 1
+        if ev.lateness_ns:
+            late_ns.append(ev.lateness_ns)
+    reply_deadline = int(period_ns * DEADLINE_FRACTION)
+    return {
+        "ticks_recorded": len(tick_stamp),
+        "deadline_misses": int(sum(causes.values())),
+        "misses_by_cause": dict(causes),
+        "misses_by_loop": {str(k): v for k, v in sorted(by_loop.items())},
+        "tick_lateness": _pct(lateness),
+        "reply_latency": _pct(replies),
+        "replies_after_deadline": int(sum(1 for r in replies if r > reply_deadline)),
+        "state_latency": _pct(states),
+        "states_after_tick_end": int(sum(1 for s in states if s > period_ns)),
+        "late_reply_lateness": _pct(late_ns),
+        "recording_truncated": rec.truncated,
+        "messages": int(sum(counts.values())),
+    }
+
+
+def run(args: argparse.Namespace) -> dict:
+    from ncs.launcher import launch
+    from ncs.net import NetConfig, free_port, open_session
+    from schemas import keys
+    from schemas import scenario as sc
+
+    scenario = sc.load(args.scenario)
+    run_id = f"soak-{int(time.time())}"
+    tmp = None
+    if args.out is None:
+        tmp = tempfile.TemporaryDirectory(prefix="ncs-soak-")
+        out = Path(tmp.name) / "soak.mcap"
+    else:
+        out = args.out
+    port = free_port()
+    obs = Observer(run_id, args.sample_period)
+    done = threading.Event()
+    result: dict = {}
+
+    def observe() -> None:
+        # the launcher's hub listens on 127.0.0.1:<port>: join it as one more peer
+        net = NetConfig(connect=(f"tcp/127.0.0.1:{port}",))
+        deadline = time.monotonic() + 60
+        while not done.is_set() and time.monotonic() < deadline:
+            try:
+                session = open_session(net)
+                break
+            except Exception:  # noqa: BLE001 - the hub is not there yet
+                time.sleep(0.05)
+        else:
+            return
+        with session:
+            subs = [session.declare_subscriber(keys.every_node(run_id), obs.on_status),
+                    session.declare_subscriber(keys.tick(run_id), obs.on_tick),
+                    session.declare_subscriber(keys.run_stop(run_id), obs.on_stop)]
+            obs.sampler(done)
+            for s in subs:
+                s.undeclare()
+
+    t = threading.Thread(target=observe, daemon=True, name="soak-observer")
+    t.start()
+    load_before = _loadavg()
+    t_start = time.monotonic()
+    try:
+        rep = launch(scenario, out=out, ticks=args.ticks, mode="realtime",
+                     tick_period=args.tick_period, run_id=run_id, port=port,
+                     timeout_s=args.ticks * args.tick_period * 3 + 120)
+    finally:
+        done.set()
+        t.join(10)
+    wall = time.monotonic() - t_start
+    period_ns = int(round(args.tick_period * 1e9))
+    result = {
+        "scenario": str(args.scenario.relative_to(ROOT) if args.scenario.is_absolute()
+                        and args.scenario.is_relative_to(ROOT) else args.scenario),
+        "ticks": args.ticks, "tick_period_s": args.tick_period, "loops": len(scenario.loops),
+        "returncode": rep.returncode, "message": rep.message[:2000],
+        "wall_s": round(wall, 2), "startup_s": round(rep.startup_s, 2),
+        "run_s": round(rep.wall_s, 2),
+        # the machine is shared: what else ran shows here (1-minute load average)
+        "loadavg_1min_before": load_before, "loadavg_1min_after": _loadavg(),
+        "cpus": os.cpu_count(),
+    }
+    if out.exists():
+        result.update(analyse(out, run_id, period_ns))
+    result["rss_kib"] = {
+        node: {"start": obs.first[node].get("VmRSS"), "end": obs.last[node].get("VmRSS"),
+               "peak": obs.last[node].get("VmHWM"), "pid": obs.pids.get(node)}
+        for node in sorted(obs.first)}
+    if tmp is not None:
+        tmp.cleanup()
+    return result
+
+
+def report(res: dict) -> str:
+    lines = [f"soak: {res['ticks']} ticks at {1 / res['tick_period_s']:.0f} Hz, {res['loops']} "
+             f"loops: exit {res['returncode']}, run {res['run_s']} s (start-up "
+             f"{res['startup_s']} s)"]
+    lines.append(f"  load average (1 min) before/after: {res['loadavg_1min_before']} / "
+                 f"{res['loadavg_1min_after']} on {res['cpus']} CPUs")
+    if res.get("message"):
+        lines.append("  " + res["message"].splitlines()[0])
+    if "deadline_misses" in res:
+        lines.append(f"deadline misses: {res['deadline_misses']} "
+                     f"({res['deadline_misses'] / max(1, res['ticks']):.2%} of ticks) "
+                     f"by cause {res['misses_by_cause']} by loop {res['misses_by_loop']}")
+        for name in ("tick_lateness", "reply_latency", "state_latency", "late_reply_lateness"):
+            p = res[name]
+            if p.get("n"):
+                lines.append(f"  {name:<20} n={p['n']:<6} p50 {p['p50_us']:>8.1f} us  "
+                             f"p95 {p['p95_us']:>8.1f} us  p99 {p['p99_us']:>8.1f} us  "
+                             f"max {p['max_us']:>9.1f} us")
+        lines.append(f"  replies after the deadline ({DEADLINE_FRACTION:.0%} of the period): "
+                     f"{res['replies_after_deadline']}; states after the tick's end: "
+                     f"{res['states_after_tick_end']}; messages recorded {res['messages']}")
+    lines.append(f"{'process':<20} {'RSS start MiB':>14} {'RSS end MiB':>12} {'peak MiB':>9}")
+    for node, r in res["rss_kib"].items():
+        def mib(v):
+            return f"{v / 1024:.1f}" if v else "-"
+
+        lines.append(f"{node:<20} {mib(r['start']):>14} {mib(r['end']):>12} {mib(r['peak']):>9}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m bench.soak", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    p.add_argument("--json", type=Path, help="also write the result here")
+    args = p.parse_args(argv)
+    res = run(args)
+    print(report(res))
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+    return 0 if res["returncode"] == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
