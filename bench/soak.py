@@ -14,9 +14,11 @@ From the recording (MCAP), after the run:
 * tick lateness: ``Tick.stamp_ns - (stamp of tick 0 + t * period)`` (how late each tick was
   started; the scheduler sleeps until the tick's time, so this is the clock's jitter plus any
   overrun of the previous tick);
-* reply latency: recorder time of a controller's reply minus its tick's stamp, against the
-  reply deadline (``deadline_fraction`` 0.5 of the period);
-* per-loop state latency: a plant's state minus its tick's stamp, against the tick's end.
+* late-reply lateness: the scheduler's own measure on its late-reply events (arrival minus
+  the reply deadline, ``deadline_fraction`` 0.5 of the period after the tick);
+* pipeline: the sender's stamp of each measurement, reply (taken when the controller starts
+  on the measurement) and plant state minus the stamp of its tick;
+* recorder lag: the recorder's log time minus the sender's stamp.
 
 Percentiles are p50 / p95 / p99 / max in microseconds.
 """
@@ -37,7 +39,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = ROOT / "scenarios" / "round-robin.toml"
-DEADLINE_FRACTION = 0.5  # the scheduler's default --deadline-fraction
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -128,10 +129,18 @@ def _pct(values) -> dict[str, float]:
 
 
 def analyse(path: Path, run_id: str, period_ns: int) -> dict:
-    """Misses and latencies from a recording of a real-time run."""
+    """Misses and latencies from a recording of a real-time run (a truncated one too)."""
     from ncs.mcapio import open_recording
     from schemas import keys
-    from schemas.messages import ChannelEvent, ChannelEventKind, Tick, decode
+    from schemas.messages import (
+        ChannelEvent,
+        ChannelEventKind,
+        ControllerReply,
+        Measurement,
+        PlantState,
+        Tick,
+        decode,
+    )
 
     rec = open_recording(path)
     tick_stamp: dict[int, int] = {}
@@ -141,19 +150,16 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
     t0 = tick_stamp[0]
     lateness = [s - (t0 + t * period_ns) for t, s in tick_stamp.items()]
     counts = rec.summary_counts()
-    reply_topics = [t for t in counts if t.endswith("/reply")]
-    state_topics = [t for t in counts if t.endswith("/state")]
-    replies, states = [], []
-    from schemas.messages import ControllerReply, PlantState
-
-    for _tp, _s, log_ns, data in rec.iter(reply_topics, log_time_order=False):
-        r = decode(ControllerReply, data)
-        if r.t in tick_stamp:
-            replies.append(log_ns - tick_stamp[r.t])
-    for _tp, _s, log_ns, data in rec.iter(state_topics, log_time_order=False):
-        st = decode(PlantState, data)
-        if st.t in tick_stamp:
-            states.append(log_ns - tick_stamp[st.t])
+    since_tick: dict[str, list[int]] = {"measurement": [], "reply": [], "state": []}
+    recorder_lag: list[int] = []
+    classes = {"measurement": Measurement, "reply": ControllerReply, "state": PlantState}
+    for kind, cls in classes.items():
+        topics = [t for t in counts if t.endswith(f"/{kind}")]
+        for _tp, _s, log_ns, data in rec.iter(topics, log_time_order=False):
+            m = decode(cls, data)
+            recorder_lag.append(log_ns - m.stamp_ns)
+            if m.t in tick_stamp:
+                since_tick[kind].append(m.stamp_ns - tick_stamp[m.t])
     causes: Counter[str] = Counter()
     by_loop: Counter[int] = Counter()
     late_ns = []
@@ -174,18 +180,18 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
             causes["other"] += 1
         if ev.lateness_ns:
             late_ns.append(ev.lateness_ns)
-    reply_deadline = int(period_ns * DEADLINE_FRACTION)
     return {
         "ticks_recorded": len(tick_stamp),
         "deadline_misses": int(sum(causes.values())),
         "misses_by_cause": dict(causes),
         "misses_by_loop": {str(k): v for k, v in sorted(by_loop.items())},
         "tick_lateness": _pct(lateness),
-        "reply_latency": _pct(replies),
-        "replies_after_deadline": int(sum(1 for r in replies if r > reply_deadline)),
-        "state_latency": _pct(states),
-        "states_after_tick_end": int(sum(1 for s in states if s > period_ns)),
         "late_reply_lateness": _pct(late_ns),
+        "measurement_after_tick": _pct(since_tick["measurement"]),
+        "reply_after_tick": _pct(since_tick["reply"]),
+        "state_after_tick": _pct(since_tick["state"]),
+        "states_after_tick_end": int(sum(1 for v in since_tick["state"] if v > period_ns)),
+        "recorder_lag": _pct(recorder_lag),
         "recording_truncated": rec.truncated,
         "messages": int(sum(counts.values())),
     }
@@ -246,7 +252,8 @@ def run(args: argparse.Namespace) -> dict:
     result = {
         "scenario": str(args.scenario.relative_to(ROOT) if args.scenario.is_absolute()
                         and args.scenario.is_relative_to(ROOT) else args.scenario),
-        "ticks": args.ticks, "tick_period_s": args.tick_period, "loops": len(scenario.loops),
+        "run_id": run_id, "ticks": args.ticks, "tick_period_s": args.tick_period,
+        "loops": len(scenario.loops),
         "returncode": rep.returncode, "message": rep.message[:2000],
         "wall_s": round(wall, 2), "startup_s": round(rep.startup_s, 2),
         "run_s": round(rep.wall_s, 2),
@@ -277,15 +284,16 @@ def report(res: dict) -> str:
         lines.append(f"deadline misses: {res['deadline_misses']} "
                      f"({res['deadline_misses'] / max(1, res['ticks']):.2%} of ticks) "
                      f"by cause {res['misses_by_cause']} by loop {res['misses_by_loop']}")
-        for name in ("tick_lateness", "reply_latency", "state_latency", "late_reply_lateness"):
+        for name in ("tick_lateness", "late_reply_lateness", "measurement_after_tick",
+                     "reply_after_tick", "state_after_tick", "recorder_lag"):
             p = res[name]
             if p.get("n"):
-                lines.append(f"  {name:<20} n={p['n']:<6} p50 {p['p50_us']:>8.1f} us  "
-                             f"p95 {p['p95_us']:>8.1f} us  p99 {p['p99_us']:>8.1f} us  "
-                             f"max {p['max_us']:>9.1f} us")
-        lines.append(f"  replies after the deadline ({DEADLINE_FRACTION:.0%} of the period): "
-                     f"{res['replies_after_deadline']}; states after the tick's end: "
-                     f"{res['states_after_tick_end']}; messages recorded {res['messages']}")
+                lines.append(f"  {name:<22} n={p['n']:<6} p50 {p['p50_us']:>10.1f} us  "
+                             f"p95 {p['p95_us']:>10.1f} us  p99 {p['p99_us']:>10.1f} us  "
+                             f"max {p['max_us']:>10.1f} us")
+        lines.append(f"  ticks recorded {res['ticks_recorded']}; states after the tick's end: "
+                     f"{res['states_after_tick_end']}; messages recorded {res['messages']}"
+                     f"{' (recording truncated)' if res['recording_truncated'] else ''}")
     lines.append(f"{'process':<20} {'RSS start MiB':>14} {'RSS end MiB':>12} {'peak MiB':>9}")
     for node, r in res["rss_kib"].items():
         def mib(v):
