@@ -22,7 +22,7 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 # Sub-commands that live in their own module: each has ``register(subparsers)`` which adds
 # its parser with ``set_defaults(func=...)``; ``func(args) -> int``.
-COMMAND_MODULES: tuple[str, ...] = ("ncs.launcher", "ncs.export", "ncs.router", "ncs.inspect", "ncs.view", "ncs.plot")  # noqa: E501
+COMMAND_MODULES: tuple[str, ...] = ("ncs.launcher", "ncs.export", "ncs.sweep", "ncs.router", "ncs.inspect", "ncs.view", "ncs.plot")  # noqa: E501
 
 
 def _positive_int(text: str) -> int:
