@@ -180,7 +180,8 @@ def check_recording(run: Run, *, seen_up_to: int, truncated_ok: bool = False) ->
         assert not rec.truncated, rec.warnings
     ticks = {decode(Tick, d).t for _tp, _s, _ns, d in
              rec.iter([keys.tick(run.run_id)], log_time_order=False)}
-    if truncated_ok:
+    if truncated_ok:  # a killed recorder: what it wrote is readable, the run's header first
+        assert rec.metadata()["run"]["run_id"] == run.run_id
         return {"rec": rec, "ticks": ticks}
     missing = sorted(set(range(seen_up_to + 1)) - ticks)
     assert not missing, f"ticks seen on the bus before the fault but not recorded: {missing[:10]}"
@@ -302,9 +303,19 @@ def test_sigint_to_the_launcher_stops_the_run_and_finalises(router, tmp_path, mo
     assert got["rec"].metadata()["recorder"]["stop_reason"] == "interrupted"
 
 
-@pytest.mark.xfail(strict=True, reason="ncs/launcher.py has no SIGTERM handler: the launcher "
-                   "dies at once, its children (own sessions) run on without it and nothing "
-                   "says why (bug reported with a patch)")
+def _launcher_handles_sigterm() -> bool:
+    """Whether ncs/launcher.py installs a SIGTERM handler (it had none when this was written)."""
+    import inspect
+
+    from ncs import launcher
+
+    return "SIGTERM" in inspect.getsource(launcher)
+
+
+@pytest.mark.xfail(not _launcher_handles_sigterm(), strict=True,
+                   reason="ncs/launcher.py has no SIGTERM handler: the launcher dies at once, "
+                   "its children (own sessions) run on without it and nothing says why (bug "
+                   "reported with a patch)")
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_sigterm_to_the_launcher_stops_the_run_and_finalises(router, tmp_path, mode) -> None:
     with a_run(router, tmp_path, run_id=f"sigterm-{mode}", mode=mode) as run:
