@@ -82,6 +82,10 @@ def register(sub) -> None:
     p.add_argument("--timeout", type=float, default=600.0, metavar="S",
                    help="give up on a run that has not ended after this long (600)")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--rerun", nargs="?", const="spawn", metavar="URL",
+                   help="stream the run live to a Rerun viewer (spawned, or at URL such as "
+                   "rerun+http://127.0.0.1:9876/proxy); fed by the recorder, so it cannot "
+                   "change the loops' timing")
     p.set_defaults(func=cmd_run)
 
 
@@ -94,10 +98,18 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.connect:
         check_endpoint(args.connect)
     out = args.out or Path("runs") / f"{Path(args.scenario).stem}.mcap"
-    rep = launch(scenario, out=out, ticks=args.ticks, mode=args.mode,
+
+    def on_term(signum: int, _frame: object) -> None:  # SIGTERM ends the run like Ctrl-C
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        rep = launch(scenario, out=out, ticks=args.ticks, mode=args.mode,
                  tick_period=args.tick_period, connect=args.connect, group=args.group,
                  run_id=args.run_id, zenoh_config=args.zenoh_config, timeout_s=args.timeout,
-                 progress=not args.no_progress)
+                 progress=not args.no_progress, rerun=args.rerun)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if rep.returncode == 0:
         print(f"ncs run: {rep.ticks_seen} ticks of {len(scenario.loops)} loops in "
               f"{rep.wall_s:.2f} s (start-up {rep.startup_s:.2f} s), recorded {rep.out}")
@@ -117,14 +129,15 @@ def _node_argv(module: str, scenario_path: str, run_id: str, net: NetConfig,
 
 def plan(scenario: sc.Scenario, *, run_id: str, net: NetConfig, out: Path, ticks: int,
          mode: str, tick_period: float | None, group: bool,
-         zenoh_config: str | None = None) -> list[Child]:
+         zenoh_config: str | None = None, rerun: str | None = None) -> list[Child]:
     """The processes of a run, in start order (recorder first, scheduler last)."""
     path = scenario.path
     names = [lp.name for lp in scenario.loops]
     common = dict(scenario_path=path, run_id=run_id, net=net, zenoh_config=zenoh_config)
-    kids = [Child("recorder", _node_argv("ncs.recorder", extra=["--out", str(out),
-                                                                "--ticks", str(ticks),
-                                                                "--clock", mode], **common))]
+    rec = ["--out", str(out), "--ticks", str(ticks), "--clock", mode]
+    if rerun:
+        rec += ["--rerun", rerun]
+    kids = [Child("recorder", _node_argv("ncs.recorder", extra=rec, **common))]
     groups = [names] if group else [[n] for n in names]
     for role, module in (("plant", "plant_node"), ("controller", "controller_node")):
         for g in groups:
@@ -142,18 +155,20 @@ def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: 
            tick_period: float | None = None, connect: str | None = None, group: bool = False,
            run_id: str | None = None, zenoh_config: str | None = None,
            timeout_s: float = 600.0, progress: bool = False,
-           env: dict[str, str] | None = None, port: int | None = None) -> RunReport:
+           env: dict[str, str] | None = None, port: int | None = None,
+           hub_mode: str = "peer", rerun: str | None = None) -> RunReport:
     """Run ``scenario`` as processes; ``port``: the hub's port on 127.0.0.1 (default: free)."""
     run_id = keys.check_run_id(run_id or keys.new_run_id())
     ticks = ticks or scenario.run.ticks
     mode = mode or scenario.run.mode
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    session, node_net = _open_hub(connect, port, zenoh_config)
-    kids = plan(scenario, run_id=run_id, net=node_net, out=out, ticks=ticks, mode=mode,
-                tick_period=tick_period, group=group, zenoh_config=zenoh_config)
-    t_start = time.monotonic()
+    session, node_net = _open_hub(connect, port, zenoh_config, hub_mode)
     logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
+    scenario = _on_disk(scenario, logdir)
+    kids = plan(scenario, run_id=run_id, net=node_net, out=out, ticks=ticks, mode=mode,
+                tick_period=tick_period, group=group, zenoh_config=zenoh_config, rerun=rerun)
+    t_start = time.monotonic()
     ticks_seen = [-1]
     first_tick = [0.0]
     bar = _bar(ticks) if progress else None
@@ -184,8 +199,9 @@ def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: 
                                               start_new_session=True)
                 k.started_ns = time.monotonic_ns()
             rc, message = _supervise(kids, timeout_s=timeout_s)
-        except KeyboardInterrupt:
-            rc, message = 130, "interrupted (Ctrl-C): run stopped, recording finalised"
+        except KeyboardInterrupt as exc:
+            why = str(exc) or "Ctrl-C"
+            rc, message = 130, f"interrupted ({why}): run stopped, recording finalised"
             _stop_all(kids, first=("scheduler",))
         finally:
             _stop_all(kids)
@@ -202,7 +218,21 @@ def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: 
                      children=codes, message=message)
 
 
-def _open_hub(connect: str | None, port: int | None, zenoh_config: str | None):
+def _on_disk(scenario: sc.Scenario, logdir: Path) -> sc.Scenario:
+    """The scenario as a file the children can read: its own file if unchanged, else a copy."""
+    p = Path(scenario.path)
+    try:
+        if p.is_file() and p.read_text(encoding="utf-8") == scenario.text:
+            return scenario
+    except OSError:
+        pass
+    copy = logdir / "scenario.toml"
+    copy.write_text(scenario.text, encoding="utf-8")
+    return sc.load(copy)
+
+
+def _open_hub(connect: str | None, port: int | None, zenoh_config: str | None,
+              hub_mode: str = "peer"):
     """The launcher's own session and the network settings of its children.
 
     With a router (``connect``) everybody is a client of it. Otherwise the launcher listens
@@ -215,12 +245,14 @@ def _open_hub(connect: str | None, port: int | None, zenoh_config: str | None):
     for attempt in range(5):
         hub = f"tcp/127.0.0.1:{port or free_port()}"
         try:
-            session = open_session(NetConfig(listen=(hub,)), config_file=zenoh_config)
+            session = open_session(NetConfig(listen=(hub,), mode=hub_mode),
+                                   config_file=zenoh_config)
         except ConfigError:
             if port or attempt == 4:
                 raise
             continue
-        return session, NetConfig(connect=(hub,))
+        return session, NetConfig(connect=(hub,), mode="client" if hub_mode == "router" else
+                                  "peer")
     raise AssertionError("unreachable")
 
 

@@ -29,6 +29,9 @@ from schemas.messages import ChannelEvent, ChannelEventKind, NodeState, NodeStat
 log = logging.getLogger(__name__)
 
 
+LINGER_TIMEOUT_S = 5.0  # a node waits this long at most for the recorder's final status
+
+
 class Stop(Exception):
     """Raised in a node's main loop when it was asked to stop (SIGINT/SIGTERM)."""
 
@@ -46,6 +49,8 @@ class Node:
         self._pubs: dict[str, Any] = {}
         self._keep: list[Any] = []
         self._stop = threading.Event()
+        self._recorder_seen = threading.Event()
+        self._recorder_done = threading.Event()
         self._lock = threading.Lock()
 
     # -- life cycle
@@ -54,9 +59,35 @@ class Node:
         self.session = open_session(self.net, config_file=self.config_file)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
+        if self.role != "recorder":
+            self._keep.append(self.session.declare_subscriber(
+                keys.node_status(self.run_id, "recorder"), self._on_recorder_status))
         return self
 
+    def _on_recorder_status(self, sample: Any) -> None:
+        try:
+            st = decode(NodeStatus, sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        if st.state == NodeState.READY:
+            self._recorder_seen.set()
+        elif st.state in (NodeState.DONE, NodeState.FAILED):
+            self._recorder_done.set()
+
+    def _linger(self) -> None:
+        """Keep the session open until the recorder has everything (or a timeout).
+
+        Closing a session drops what is still queued for a slow subscriber: seen as a few
+        Apply messages missing in the recorder's count check under load. So a node that saw
+        a recorder waits for the recorder's final status before it closes.
+        """
+        if self._recorder_seen.is_set() and not self._recorder_done.wait(LINGER_TIMEOUT_S):
+            log.warning("%s: the recorder did not confirm the end of the run within %.0f s",
+                        self.node, LINGER_TIMEOUT_S)
+
     def __exit__(self, *exc: object) -> None:
+        if self.session is not None and self.role != "recorder":
+            self._linger()
         for obj in reversed(self._keep):
             try:
                 obj.undeclare()
