@@ -29,7 +29,9 @@ from schemas.messages import NodeState, NodeStatus, RunStop, decode
 
 log = logging.getLogger(__name__)
 
-FINAL_STATUS_TIMEOUT_S = 5.0
+FINAL_STATUS_TIMEOUT_S = 10.0  # after RunStop: wait this long for the nodes' final counts
+INTERRUPTED_GRACE_S = 2.0  # after SIGINT/SIGTERM (the launcher kills after 10 s)
+FLUSH_EVERY_S = 1.0
 
 
 class Recorder:
@@ -37,10 +39,21 @@ class Recorder:
         self.writer, self.run_id = writer, run_id
         self.counts: Counter[str] = Counter()
         self.invalid = 0
+        self.errors = 0
         self.lock = threading.Lock()
         self.on_control = None  # callback for RunStop / NodeStatus
+        self.live = None  # ncs.view.LiveLogger when streaming to Rerun
 
     def on_sample(self, sample) -> None:
+        """Zenoh callback: an exception here would vanish in a Zenoh thread, so none escapes."""
+        try:
+            self._on_sample(sample)
+        except Exception as exc:  # noqa: BLE001 - counted, logged, and fails the count check
+            with self.lock:
+                self.errors += 1
+            log.exception("recorder could not record a sample on %s: %s", sample.key_expr, exc)
+
+    def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
         now = time.time_ns()
@@ -60,6 +73,8 @@ class Recorder:
                           publish_time_ns=getattr(msg, "stamp_ns", 0) or now)
         with self.lock:
             self.counts[key] += 1
+        if self.live is not None:
+            self.live.on_message(key, msg, now)
         if isinstance(msg, NodeStatus | RunStop) and self.on_control is not None:
             self.on_control(key, msg)
 
@@ -73,11 +88,31 @@ def check_counts(recorded: Counter, finals: dict[str, NodeStatus]) -> list[str]:
             for topic, n in sorted(expected.items()) if recorded.get(topic, 0) < n]
 
 
+def live_logger(scenario: sc.Scenario, run_id: str, target: str):
+    """A LiveLogger on a Rerun stream: a spawned viewer ("spawn"), a file (``*.rrd``, what
+    the tests use) or a viewer at a URL (``rerun+http://HOST:PORT/proxy``)."""
+    import rerun as rr
+
+    from ncs.view import APPLICATION_ID, LiveLogger, viewer_executable
+
+    stream = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
+    if target == "spawn":
+        rr.spawn(executable_path=viewer_executable(), recording=stream)
+    elif target.endswith(".rrd"):
+        stream.set_sinks(rr.FileSink(target))
+    else:
+        stream.set_sinks(rr.GrpcSink(target))
+    return LiveLogger(stream, scenario_toml=scenario.text,
+                      loops=[lp.name for lp in scenario.loops])
+
+
 def serve(*, scenario: sc.Scenario, run_id: str, node: Node, out: Path, mode: str,
-          ticks: int) -> int:
+          ticks: int, rerun: str | None = None) -> int:
     writer = open_writer(out, run_metadata(scenario, run_id=run_id, kind="bus", mode=mode,
                                            ticks=ticks))
     rec = Recorder(writer, run_id)
+    if rerun:
+        rec.live = live_logger(scenario, run_id, rerun)
     rec.on_control = lambda key, msg: node.inbox.put((key, msg))
     try:
         node.session.declare_subscriber(keys.everything(run_id), rec.on_sample)
@@ -87,12 +122,18 @@ def serve(*, scenario: sc.Scenario, run_id: str, node: Node, out: Path, mode: st
         finals: dict[str, NodeStatus] = {}
         stop: RunStop | None = None
         interrupted = False
+        last_flush = time.monotonic()
         while stop is None:
             try:
-                item = node.next(None)
+                item = node.next(FLUSH_EVERY_S)
             except Stop:
                 interrupted = True
                 break
+            if time.monotonic() - last_flush >= FLUSH_EVERY_S:
+                writer.flush()  # a killed recorder loses at most the last second
+                last_flush = time.monotonic()
+            if item is None:
+                continue
             _, msg = item
             if isinstance(msg, RunStop):
                 stop = msg
@@ -101,11 +142,14 @@ def serve(*, scenario: sc.Scenario, run_id: str, node: Node, out: Path, mode: st
                 if msg.state in (NodeState.DONE, NodeState.FAILED):
                     finals[msg.node] = msg
         # the run is over: collect final statuses, then compare counts (short grace period)
-        deadline = time.monotonic() + FINAL_STATUS_TIMEOUT_S
+        grace = INTERRUPTED_GRACE_S if interrupted else FINAL_STATUS_TIMEOUT_S
+        deadline = time.monotonic() + grace
         while time.monotonic() < deadline:
             pending = started - set(finals) - {"recorder"}
             missing = check_counts(rec.counts, finals)
             if not pending and not missing:
+                log.info("counts complete %.3f s after the run stopped",
+                         grace - (deadline - time.monotonic()))
                 break
             try:
                 item = node.next(0.05)
@@ -126,6 +170,13 @@ def serve(*, scenario: sc.Scenario, run_id: str, node: Node, out: Path, mode: st
         })
     finally:
         writer.close()
+        if rec.live is not None:
+            rec.live.stream.flush()
+            rec.live.stream.disconnect()
+    # the nodes keep their sessions open until they see this (see Node._linger)
+    node.status(NodeState.FAILED if missing else NodeState.DONE,
+                f"{total} messages recorded; count check {'FAILED' if missing else 'ok'}")
+    time.sleep(0.2)  # let the final status leave before the session closes
     print(f"recorder: {total} messages on {len(rec.counts)} topics in {out}"
           f"{f', {rec.invalid} invalid payloads kept raw' if rec.invalid else ''}",
           file=sys.stderr)
@@ -145,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True, help="MCAP file to write")
     p.add_argument("--ticks", type=int)
     p.add_argument("--clock", choices=("lockstep", "realtime"))
+    p.add_argument("--rerun", metavar="URL|spawn", help="also stream to a Rerun viewer")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s recorder: %(message)s")
     try:
@@ -153,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
                   net=net_config(args), config_file=args.zenoh_config) as node:
             return serve(scenario=scenario, run_id=args.run_id, node=node, out=args.out,
                          mode=args.clock or scenario.run.mode,
-                         ticks=args.ticks or scenario.run.ticks)
+                         ticks=args.ticks or scenario.run.ticks, rerun=args.rerun)
     except NcsError as exc:
         print(f"ncs-recorder: {exc}", file=sys.stderr)
         return 2 if exc.__class__.__name__ == "ConfigError" else 1
