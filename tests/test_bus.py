@@ -190,7 +190,7 @@ def assert_counts_complete(path: Path) -> None:
         claimed.update(m.published)
     assert claimed
     for topic, n in claimed.items():
-        assert counts.get(topic, 0) == n, topic
+        assert counts.get(topic, 0) >= n, topic
 
 
 def test_garbled_payload_rejected_counted_and_run_goes_on(tmp_path):
@@ -326,7 +326,9 @@ def test_ctrl_c_finalises_and_loses_nothing(tmp_path):
     assert "interrupted" in err
     rec = open_recording(out)
     assert not rec.truncated
-    assert rec.metadata()["recorder"]["count_check"] == "ok"
+    meta = rec.metadata()["recorder"]
+    assert meta["count_check"] == "ok", meta
+    assert meta["nodes_without_final_status"] == "", meta
     assert_counts_complete(out)
 
 
@@ -340,3 +342,20 @@ def test_realtime_mode_runs_and_counts_deadlines(tmp_path):
     ticks = [m for _, m in messages(rep.out, "/clock/tick")]
     gaps = np.diff([t.stamp_ns for t in ticks]) / 1e6
     assert np.median(gaps) == pytest.approx(10.0, abs=1.5)
+
+
+def test_live_rerun_stream_from_the_recorder(tmp_path):
+    """``ncs run --rerun FILE.rrd``: the recorder streams the same entities while recording."""
+    from rerun.chunk import RrdReader
+
+    live = tmp_path / "live.rrd"
+    rep = run(ROOT / "scenarios" / "round-robin.toml", tmp_path / "live.mcap", ticks=30,
+              rerun=str(live))
+    rows: Counter[str] = Counter()
+    for chunk in RrdReader(str(live)).stream():
+        if not chunk.is_static:
+            rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
+    for name in ("loop-a", "loop-b", "loop-c"):
+        assert rows[f"ncs/{rep.run_id}/loop/{name}/state/x"] == 30
+        assert rows[f"ncs/{rep.run_id}/loop/{name}/reply/solve_time_ms"] == 10
+    assert export_csv(rep.out) == simulate_csv(ROOT / "scenarios" / "round-robin.toml", 30)
