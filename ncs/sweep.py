@@ -801,7 +801,10 @@ def run_points(
     else:
         pool = _pool_context().Pool(processes=jobs, initializer=_worker_init)
         try:
-            for label, res, err in pool.imap_unordered(_pool_call, [(p, opts) for p in points]):
+            # longest first (a point's run time grows with its period: M OCPs per loop),
+            # so that no long point is left alone at the end
+            tasks = [(p, opts) for p in sorted(points, key=lambda p: -p.period)]
+            for label, res, err in pool.imap_unordered(_pool_call, tasks):
                 finish(label, res, err)
             pool.close()
         except KeyboardInterrupt:
