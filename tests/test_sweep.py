@@ -307,11 +307,13 @@ def test_ctrl_c_with_two_jobs_prints_partial_table_and_exits_130(tmp_path):
 @pytest.mark.integration
 @pytest.mark.skipif(not sweep.bus_available(), reason="ncs run not available")
 def test_bus_point_equals_in_process(tmp_path):
-    base = ["sweep", str(SINGLE), "--period", "2..3", "--ticks", "20", "--json", "--no-plot"]
+    # one point (p = 2: infeasible solves to count), one real multi-process run
+    base = ["sweep", str(SINGLE), "--period", "2", "--ticks", "20", "--json", "--no-plot"]
     rc, bus = run_cli([*base, "--bus", "--out", str(tmp_path / "bus")])
     assert rc == 0
     rc, inproc = run_cli([*base, "--out", str(tmp_path / "in")])
     assert rc == 0
     a, b = json.loads(bus), json.loads(inproc)
     assert [p["loops"] for p in a["points"]] == [p["loops"] for p in b["points"]]
+    assert a["points"][0]["loops"]["reference"]["infeasible_solves"] > 0
     assert all(os.path.exists(p["files"]["mcap"]) for p in a["points"])
