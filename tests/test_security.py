@@ -318,3 +318,101 @@ def test_a_run_through_the_auth_router_is_closed_to_intruders(auth_router, tmp_p
                                         ticks=None, csv=str(tmp_path / "sim.csv"), out=None,
                                         loops=None, solver="sqp", no_progress=True))
     assert (tmp_path / "run.csv").read_bytes() == (tmp_path / "sim.csv").read_bytes()
+
+
+# ----------------------------------------------------------------------------- TLS
+
+
+def test_tls_router_config_keeps_the_same_login_and_access_control() -> None:
+    import zenoh
+
+    plain = zenoh.Config.from_file(str(CONFIG / "router-auth.json5"))
+    tls = zenoh.Config.from_file(str(CONFIG / "router-tls-auth.json5"))
+    for key in ("transport/auth", "access_control", "mode"):
+        assert json.loads(tls.get_json(key)) == json.loads(plain.get_json(key)), key
+    client_plain = zenoh.Config.from_file(str(CONFIG / "client-auth.json5"))
+    client_tls = zenoh.Config.from_file(str(CONFIG / "client-tls-auth.json5"))
+    assert json.loads(client_tls.get_json("transport/auth")) == \
+        json.loads(client_plain.get_json("transport/auth"))
+
+
+@pytest.fixture(scope="module")
+def tls_tree(tmp_path_factory):
+    """A copy of config/zenoh with certificates from make-tls.sh for 127.0.0.1 and localhost."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed (needed to make the test certificates)")
+    root = tmp_path_factory.mktemp("tls-tree")
+    shutil.copytree(CONFIG, root / "config" / "zenoh")
+    r = subprocess.run(["sh", "config/zenoh/make-tls.sh", "127.0.0.1", "localhost"], cwd=root,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    tls = root / "config" / "zenoh" / "tls"
+    assert {"ca.pem", "ca.key", "router.pem", "router.key", ".gitignore"} <= \
+        {p.name for p in tls.iterdir()}
+    assert (tls / ".gitignore").read_text().strip() == "*"
+    return root
+
+
+@pytest.fixture(scope="module")
+def tls_router(tls_tree):
+    with RouterProcess([f"tls/127.0.0.1:{free_port()}"],
+                       config_file="config/zenoh/router-tls-auth.json5", cwd=tls_tree) as r:
+        yield r
+
+
+def _tls_client(endpoint: str, config_file: str | None):
+    return open_session(NetConfig(connect=(endpoint,), listen=(), mode="client"),
+                        config_file=config_file)
+
+
+def test_tls_with_credentials_works(tls_router, tls_tree, monkeypatch) -> None:
+    monkeypatch.chdir(tls_tree)  # the configuration's paths are relative to the tree
+    for host in ("127.0.0.1", "localhost"):  # both names are in the certificate
+        ep = tls_router.endpoint.replace("127.0.0.1", host)
+        with _tls_client(ep, "config/zenoh/client-tls-auth.json5") as a, \
+                _tls_client(ep, "config/zenoh/client-tls-auth.json5") as b:
+            inbox = Inbox()
+            sub = a.declare_subscriber(keys.everything(RUN), inbox)
+            _settle()
+            b.put(keys.tick(RUN), b"over tls")
+            assert inbox.wait_for(1)
+            assert inbox.payloads() == [b"over tls"]
+            sub.undeclare()
+
+
+def test_tls_refuses_plain_tcp_untrusted_and_anonymous(tls_router, tls_tree, monkeypatch,
+                                                       tmp_path) -> None:
+    monkeypatch.chdir(tls_tree)
+    port = tls_router.endpoint.rsplit(":", 1)[1]
+    with pytest.raises(ConfigError):  # plain TCP to the TLS port
+        _tls_client(f"tcp/127.0.0.1:{port}", "config/zenoh/client-auth.json5")
+    with pytest.raises(ConfigError):  # TLS without trusting the run's CA
+        _tls_client(tls_router.endpoint, "config/zenoh/client-auth.json5")
+    anonymous = tmp_path / "anonymous.json5"
+    anonymous.write_text('{transport: {link: {tls: {root_ca_certificate: '
+                         f'"{tls_tree}/config/zenoh/tls/ca.pem"}}}}}}')
+    with pytest.raises(ConfigError):  # TLS with the CA but no credentials
+        _tls_client(tls_router.endpoint, str(anonymous))
+
+
+@pytest.mark.integration
+def test_a_run_over_tls_with_credentials_equals_simulate(tls_router, tls_tree, monkeypatch,
+                                                         tmp_path) -> None:
+    monkeypatch.chdir(tls_tree)  # the children inherit it: relative paths still resolve
+    scenario = sc.load(ROOT / "scenarios" / "round-robin.toml")
+    rep = launch(scenario, out=tmp_path / "tls.mcap", connect=tls_router.endpoint,
+                 run_id="sec-tls", zenoh_config="config/zenoh/client-tls-auth.json5",
+                 timeout_s=120)
+    assert rep.returncode == 0, rep.message
+    from ncs.cli import cmd_simulate
+    from ncs.export import cmd_export
+
+    cmd_export(argparse.Namespace(recording=rep.out, csv=str(tmp_path / "run.csv")))
+    with contextlib.redirect_stdout(io.StringIO()):
+        cmd_simulate(argparse.Namespace(scenario=ROOT / "scenarios" / "round-robin.toml",
+                                        ticks=None, csv=str(tmp_path / "sim.csv"), out=None,
+                                        loops=None, solver="sqp", no_progress=True))
+    assert (tmp_path / "run.csv").read_bytes() == (tmp_path / "sim.csv").read_bytes()
