@@ -265,7 +265,7 @@ def test_dockerfile_pins_its_base_and_installs_from_pyproject(pyproject) -> None
 
 def test_dockerignore_keeps_local_state_out() -> None:
     ignored = set((ROOT / ".dockerignore").read_text(encoding="utf-8").split())
-    assert {".git", ".venv", "runs", "*.mcap"} <= ignored
+    assert {".git", ".venv", "runs", "*.mcap", "config/zenoh/tls"} <= ignored
 
 
 # ----------------------------------------------------------------------------- run it
