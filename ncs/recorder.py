@@ -54,6 +54,8 @@ class Recorder:
             log.exception("recorder could not record a sample on %s: %s", sample.key_expr, exc)
 
     def _on_sample(self, sample) -> None:
+        if self.writer.closed:  # the run is over and the file final: nothing more goes in
+            return
         key = str(sample.key_expr)
         data = sample.payload.to_bytes()
         now = time.time_ns()
@@ -69,8 +71,13 @@ class Recorder:
             log.error("protocol error on %s: %s (kept raw on %s/_invalid)", key, exc, key)
             self.writer.write(key + "/_invalid", "", data, log_time_ns=now)
             return
-        self.writer.write(key, cls.schema_name, data, log_time_ns=now,
-                          publish_time_ns=getattr(msg, "stamp_ns", 0) or now)
+        self.writer.write(
+            key,
+            cls.schema_name,
+            data,
+            log_time_ns=now,
+            publish_time_ns=getattr(msg, "stamp_ns", 0) or now,
+        )
         with self.lock:
             self.counts[key] += 1
         if self.live is not None:
@@ -84,8 +91,11 @@ def check_counts(recorded: Counter, finals: dict[str, NodeStatus]) -> list[str]:
     expected: Counter[str] = Counter()
     for st in finals.values():
         expected.update(st.published)
-    return [f"{topic}: published {n}, recorded {recorded.get(topic, 0)}"
-            for topic, n in sorted(expected.items()) if recorded.get(topic, 0) < n]
+    return [
+        f"{topic}: published {n}, recorded {recorded.get(topic, 0)}"
+        for topic, n in sorted(expected.items())
+        if recorded.get(topic, 0) < n
+    ]
 
 
 def live_logger(scenario: sc.Scenario, run_id: str, target: str):
@@ -102,14 +112,22 @@ def live_logger(scenario: sc.Scenario, run_id: str, target: str):
         stream.set_sinks(rr.FileSink(target))
     else:
         stream.set_sinks(rr.GrpcSink(target))
-    return LiveLogger(stream, scenario_toml=scenario.text,
-                      loops=[lp.name for lp in scenario.loops])
+    return LiveLogger(stream, scenario_toml=scenario.text, loops=[lp.name for lp in scenario.loops])
 
 
-def serve(*, scenario: sc.Scenario, run_id: str, node: Node, out: Path, mode: str,
-          ticks: int, rerun: str | None = None) -> int:
-    writer = open_writer(out, run_metadata(scenario, run_id=run_id, kind="bus", mode=mode,
-                                           ticks=ticks))
+def serve(
+    *,
+    scenario: sc.Scenario,
+    run_id: str,
+    node: Node,
+    out: Path,
+    mode: str,
+    ticks: int,
+    rerun: str | None = None,
+) -> int:
+    writer = open_writer(
+        out, run_metadata(scenario, run_id=run_id, kind="bus", mode=mode, ticks=ticks)
+    )
     rec = Recorder(writer, run_id)
     if rerun:
         rec.live = live_logger(scenario, run_id, rerun)
@@ -148,43 +166,60 @@ def serve(*, scenario: sc.Scenario, run_id: str, node: Node, out: Path, mode: st
             pending = started - set(finals) - {"recorder"}
             missing = check_counts(rec.counts, finals)
             if not pending and not missing:
-                log.info("counts complete %.3f s after the run stopped",
-                         grace - (deadline - time.monotonic()))
+                log.info(
+                    "counts complete %.3f s after the run stopped",
+                    grace - (deadline - time.monotonic()),
+                )
                 break
             try:
                 item = node.next(0.05)
             except Stop:
                 continue
-            if item and isinstance(item[1], NodeStatus) and item[1].state in (
-                    NodeState.DONE, NodeState.FAILED):
+            if (
+                item
+                and isinstance(item[1], NodeStatus)
+                and item[1].state in (NodeState.DONE, NodeState.FAILED)
+            ):
                 finals[item[1].node] = item[1]
                 started.add(item[1].node)
         pending = sorted(started - set(finals) - {"recorder"})
         missing = check_counts(rec.counts, finals)
         total = sum(rec.counts.values())
-        writer.add_metadata("recorder", {
-            "messages": str(total), "invalid": str(rec.invalid),
-            "stop_reason": stop.reason if stop else ("interrupted" if interrupted else "?"),
-            "nodes_without_final_status": ",".join(pending),
-            "missing": "; ".join(missing)[:4000], "count_check": "ok" if not missing else "FAILED",
-        })
+        writer.add_metadata(
+            "recorder",
+            {
+                "messages": str(total),
+                "invalid": str(rec.invalid),
+                "stop_reason": stop.reason if stop else ("interrupted" if interrupted else "?"),
+                "nodes_without_final_status": ",".join(pending),
+                "missing": "; ".join(missing)[:4000],
+                "count_check": "ok" if not missing else "FAILED",
+            },
+        )
     finally:
         writer.close()
         if rec.live is not None:
             rec.live.stream.flush()
             rec.live.stream.disconnect()
     # the nodes keep their sessions open until they see this (see Node._linger)
-    node.status(NodeState.FAILED if missing else NodeState.DONE,
-                f"{total} messages recorded; count check {'FAILED' if missing else 'ok'}")
+    node.status(
+        NodeState.FAILED if missing else NodeState.DONE,
+        f"{total} messages recorded; count check {'FAILED' if missing else 'ok'}",
+    )
     time.sleep(0.2)  # let the final status leave before the session closes
-    print(f"recorder: {total} messages on {len(rec.counts)} topics in {out}"
-          f"{f', {rec.invalid} invalid payloads kept raw' if rec.invalid else ''}",
-          file=sys.stderr)
+    print(
+        f"recorder: {total} messages on {len(rec.counts)} topics in {out}"
+        f"{f', {rec.invalid} invalid payloads kept raw' if rec.invalid else ''}",
+        file=sys.stderr,
+    )
     if missing:
         raise RunError("recording is missing messages: " + "; ".join(missing[:10]))
     if pending:
-        print(f"recorder: no final status from {', '.join(pending)} (died?); counts checked "
-              "for the others", file=sys.stderr)
+        print(
+            f"recorder: no final status from {', '.join(pending)} (died?); counts checked "
+            "for the others",
+            file=sys.stderr,
+        )
     if stop is not None and stop.reason == "failed":
         return 1
     return 0 if stop is not None and stop.reason == "completed" else 130
@@ -201,11 +236,22 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s recorder: %(message)s")
     try:
         scenario = sc.load(args.scenario)
-        with Node(role="recorder", name="", run_id=keys.check_run_id(args.run_id),
-                  net=net_config(args), config_file=args.zenoh_config) as node:
-            return serve(scenario=scenario, run_id=args.run_id, node=node, out=args.out,
-                         mode=args.clock or scenario.run.mode,
-                         ticks=args.ticks or scenario.run.ticks, rerun=args.rerun)
+        with Node(
+            role="recorder",
+            name="",
+            run_id=keys.check_run_id(args.run_id),
+            net=net_config(args),
+            config_file=args.zenoh_config,
+        ) as node:
+            return serve(
+                scenario=scenario,
+                run_id=args.run_id,
+                node=node,
+                out=args.out,
+                mode=args.clock or scenario.run.mode,
+                ticks=args.ticks or scenario.run.ticks,
+                rerun=args.rerun,
+            )
     except NcsError as exc:
         print(f"ncs-recorder: {exc}", file=sys.stderr)
         return 2 if exc.__class__.__name__ == "ConfigError" else 1

@@ -37,30 +37,52 @@ class ChannelCore:
         granted = self.spec.slots[slot]
         events = []
         if not granted:
-            events.append(event(t, stamp_ns, -1, ChannelEventKind.IDLE_SLOT,
-                                f"slot {slot} is idle"))
+            events.append(
+                event(t, stamp_ns, -1, ChannelEventKind.IDLE_SLOT, f"slot {slot} is idle")
+            )
         return Tick(t=t, stamp_ns=stamp_ns, granted=tuple(granted), slot=slot), events
 
     def submit(self, reply: ControllerReply, t: int, stamp_ns: int) -> list[ChannelEvent]:
         """A controller's reply to the grant of tick ``reply.t``, handled at tick ``t``."""
         if reply.kind == ReplyKind.UNUSED_GRANT:
-            return [event(t, stamp_ns, reply.loop, ChannelEventKind.UNUSED_GRANT,
-                          f"loop {reply.loop} left its grant at t={reply.t} unused")]
+            return [
+                event(
+                    t,
+                    stamp_ns,
+                    reply.loop,
+                    ChannelEventKind.UNUSED_GRANT,
+                    f"loop {reply.loop} left its grant at t={reply.t} unused",
+                )
+            ]
         seq = reply.sequence
         rng = np.random.default_rng([self.seed, IMPAIRMENT_STREAM, seq.loop, seq.t_sent])
         sp = self.spec
         if sp.drop_probability and rng.random() < sp.drop_probability:
-            return [event(t, stamp_ns, seq.loop, ChannelEventKind.DROP,
-                          f"sequence of loop {seq.loop} sent at t={seq.t_sent} dropped")]
+            return [
+                event(
+                    t,
+                    stamp_ns,
+                    seq.loop,
+                    ChannelEventKind.DROP,
+                    f"sequence of loop {seq.loop} sent at t={seq.t_sent} dropped",
+                )
+            ]
         delay = 0
         if sp.delay_ticks and rng.random() < sp.delay_probability:
             delay = sp.delay_ticks
         due = max(t, seq.t_sent + delay)
         self._queue[due].append(seq)
         if due > seq.t_sent:
-            return [event(t, stamp_ns, seq.loop, ChannelEventKind.DELAY,
-                          f"sequence of loop {seq.loop} sent at t={seq.t_sent} delivered at "
-                          f"t={due}", delay_ticks=due - seq.t_sent)]
+            return [
+                event(
+                    t,
+                    stamp_ns,
+                    seq.loop,
+                    ChannelEventKind.DELAY,
+                    f"sequence of loop {seq.loop} sent at t={seq.t_sent} delivered at t={due}",
+                    delay_ticks=due - seq.t_sent,
+                )
+            ]
         return []
 
     def apply(self, t: int, stamp_ns: int) -> Apply:
@@ -71,7 +93,22 @@ class ChannelCore:
         return sum(len(v) for v in self._queue.values())
 
 
-def event(t: int, stamp_ns: int, loop: int, kind: ChannelEventKind, detail: str, *,
-          delay_ticks: int = 0, lateness_ns: int = 0) -> ChannelEvent:
-    return ChannelEvent(t=t, stamp_ns=stamp_ns, loop=loop, kind=kind, delay_ticks=delay_ticks,
-                        lateness_ns=lateness_ns, detail=detail)
+def event(
+    t: int,
+    stamp_ns: int,
+    loop: int,
+    kind: ChannelEventKind,
+    detail: str,
+    *,
+    delay_ticks: int = 0,
+    lateness_ns: int = 0,
+) -> ChannelEvent:
+    return ChannelEvent(
+        t=t,
+        stamp_ns=stamp_ns,
+        loop=loop,
+        kind=kind,
+        delay_ticks=delay_ticks,
+        lateness_ns=lateness_ns,
+        detail=detail,
+    )

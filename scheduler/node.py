@@ -77,8 +77,7 @@ def versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
     out = {}
-    for pkg in ("ncs-cosim", "eclipse-zenoh", "casadi", "numpy", "mcap", "protobuf",
-                "rerun-sdk"):
+    for pkg in ("ncs-cosim", "eclipse-zenoh", "casadi", "numpy", "mcap", "protobuf", "rerun-sdk"):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:
@@ -91,141 +90,235 @@ def required_nodes(scenario: sc.Scenario, *, recorder: bool = True) -> set[str]:
     return need | ({"recorder"} if recorder else set())
 
 
-def serve(*, scenario: sc.Scenario, run_id: str, node: Node, ticks: int, clock: Clock,
-          ready_timeout_s: float = 60.0, reply_timeout_s: float = 30.0,
-          recorder: bool = True) -> int:
-    seed = scenario.run.seed
-    channel = ChannelCore(scenario.channel, seed=seed)
-    L = len(scenario.loops)
-    names = [lp.name for lp in scenario.loops]
-    k_tick, k_apply, k_event = keys.tick(run_id), keys.apply(run_id), keys.channel_event(run_id)
-    node.subscribe(keys.every_loop(run_id, "reply"), ControllerReply)
-    node.subscribe(keys.every_loop(run_id, "state"), PlantState)
-    node.watch_liveliness(keys.every_liveliness(run_id))
-    node.token()
-    alive: set[str] = set()
-    prefix = keys.liveliness(run_id, "x")[:-1]
-    need = required_nodes(scenario, recorder=recorder)
+class SchedulerRun:
+    """One run's clock loop on the bus; ``run()`` returns the exit code (see ``serve``)."""
 
-    def handle_alive(payload) -> None:
+    def __init__(
+        self,
+        *,
+        scenario: sc.Scenario,
+        run_id: str,
+        node: Node,
+        ticks: int,
+        clock: Clock,
+        reply_timeout_s: float,
+        recorder: bool,
+    ) -> None:
+        self.scenario, self.run_id, self.node = scenario, run_id, node
+        self.ticks, self.clock, self.reply_timeout_s = ticks, clock, reply_timeout_s
+        self.channel = ChannelCore(scenario.channel, seed=scenario.run.seed)
+        self.names = [lp.name for lp in scenario.loops]
+        self.k_tick, self.k_apply = keys.tick(run_id), keys.apply(run_id)
+        self.k_event = keys.channel_event(run_id)
+        self.need = required_nodes(scenario, recorder=recorder)
+        self.prefix = keys.liveliness(run_id, "x")[:-1]
+        self.alive: set[str] = set()
+        self.started = False
+        self.t = -1
+        self.misses = 0
+        self.late: list[ControllerReply] = []  # replies after their deadline, sent next tick
+        self.overdue: set[tuple[int, int]] = set()  # (loop, t) whose reply missed its deadline
+        node.subscribe(keys.every_loop(run_id, "reply"), ControllerReply)
+        node.subscribe(keys.every_loop(run_id, "state"), PlantState)
+        node.watch_liveliness(keys.every_liveliness(run_id))
+        node.token()
+
+    # -- helpers
+
+    def _event(self, loop: int, kind: ChannelEventKind, detail: str, **kw) -> None:
+        self.node.publish(self.k_event, event(self.t, time.time_ns(), loop, kind, detail, **kw))
+
+    def _alive(self, payload) -> None:
         key, up = payload
-        who = key[len(prefix):]
+        who = key[len(self.prefix) :]
         if up:
-            alive.add(who)
-        elif who in alive:
-            alive.discard(who)
-            if started and who in need:
-                raise RunError(f"node {who} disappeared at t={t} (its process died or lost "
-                               "the network); the run cannot go on")
+            self.alive.add(who)
+        elif who in self.alive:
+            self.alive.discard(who)
+            if self.started and who in self.need:
+                raise RunError(
+                    f"node {who} disappeared at t={self.t} (its process died or "
+                    "lost the network); the run cannot go on"
+                )
 
-    started = False
-    t = -1
-    deadline = time.monotonic() + ready_timeout_s
-    while not need <= alive:
-        item = node.next(max(0.0, deadline - time.monotonic()))
-        if item is None:
-            missing = ", ".join(sorted(need - alive))
-            raise RunError(f"timed out after {ready_timeout_s:.0f} s waiting for: {missing}")
-        if item[0] == "__alive__":
-            handle_alive(item[1])
-    node.status(NodeState.RUNNING, f"{L} loops, {ticks} ticks")
-    node.publish(keys.run_start(run_id), RunStart(
-        run_id=run_id, scenario_path=scenario.path, scenario_toml=scenario.text, seed=seed,
-        mode="realtime" if clock.realtime else "lockstep", ticks=ticks,
-        tick_period_ns=clock.period_ns, loops=tuple(names), versions=versions(),
-        stamp_ns=time.time_ns()))
-    started = True
-    misses = 0
-    late: list[ControllerReply] = []
-    reason, detail = "completed", ""
-    clock.start()
-    try:
-        for t in range(ticks):
-            if clock.realtime:
-                clock.wait_until(clock.tick_start_ns(t))
-            tick, evs = channel.begin(t, time.time_ns())
-            node.publish(k_tick, tick)
-            for ev in evs:
-                node.publish(k_event, ev)
-            for r in late:  # replies that missed an earlier deadline go out now
-                for ev in channel.submit(r, t, time.time_ns()):
-                    node.publish(k_event, ev)
-            late = []
-            waiting = set(tick.granted)
-            replies: dict[int, ControllerReply] = {}
-            limit = (clock.reply_deadline_ns(t) if clock.realtime
-                     else time.monotonic_ns() + int(reply_timeout_s * 1e9))
-            while waiting:
-                item = node.next(max(0, limit - time.monotonic_ns()) / 1e9)
-                if item is None:
-                    if not clock.realtime:
-                        raise RunError(f"no reply from controller/{names[min(waiting)]} to the "
-                                       f"grant at t={t} within {reply_timeout_s:.0f} s")
-                    break
-                key, msg = item
-                if key == "__alive__":
-                    handle_alive(msg)
-                elif isinstance(msg, ControllerReply):
-                    if msg.t == t and msg.loop in waiting:
-                        waiting.discard(msg.loop)
-                        replies[msg.loop] = msg
-                    else:
-                        misses += 1
-                        late_ns = time.monotonic_ns() - clock.reply_deadline_ns(msg.t)
-                        node.publish(k_event, event(
-                            t, time.time_ns(), msg.loop, ChannelEventKind.DEADLINE_MISS,
-                            f"reply of loop {msg.loop} to the grant at t={msg.t} arrived late",
-                            lateness_ns=max(0, late_ns)))
-                        late.append(msg)
-            for i in sorted(replies):
-                for ev in channel.submit(replies[i], t, time.time_ns()):
-                    node.publish(k_event, ev)
-            for i in sorted(waiting):  # real time only: replies that are not there yet
-                node.publish(k_event, event(t, time.time_ns(), i, ChannelEventKind.DEADLINE_MISS,
-                                            f"no reply of loop {i} by the deadline of t={t}"))
-            node.publish(k_apply, channel.apply(t, time.time_ns()))
-            states = set()
-            limit = (clock.state_deadline_ns(t) if clock.realtime
-                     else time.monotonic_ns() + int(reply_timeout_s * 1e9))
-            while len(states) < L:
-                item = node.next(max(0, limit - time.monotonic_ns()) / 1e9)
-                if item is None:
-                    missing = [names[i] for i in range(L) if i not in states]
-                    if not clock.realtime:
-                        raise RunError(f"no state from plant/{missing[0]} for t={t} within "
-                                       f"{reply_timeout_s:.0f} s")
-                    misses += len(missing)
-                    for i in range(L):
-                        if i not in states:
-                            node.publish(k_event, event(
-                                t, time.time_ns(), i, ChannelEventKind.DEADLINE_MISS,
-                                f"plant of loop {i} did not report t={t} within the tick"))
-                    break
-                key, msg = item
-                if key == "__alive__":
-                    handle_alive(msg)
-                elif isinstance(msg, PlantState) and msg.t == t:
-                    states.add(msg.loop)
-                elif isinstance(msg, ControllerReply):
-                    late.append(msg)  # a reply after Apply: handled as late next tick
-                    misses += 1
-                    node.publish(k_event, event(
-                        t, time.time_ns(), msg.loop, ChannelEventKind.DEADLINE_MISS,
-                        f"reply of loop {msg.loop} to the grant at t={msg.t} arrived after "
-                        "the apply", lateness_ns=max(0, time.monotonic_ns()
-                                                     - clock.reply_deadline_ns(msg.t))))
-    except Stop:
-        reason, detail = "interrupted", f"stopped by signal at t={t}"
-    except RunError as exc:
-        reason, detail = "failed", str(exc)
-    node.publish(keys.run_stop(run_id), RunStop(stamp_ns=time.time_ns(),
-                                                ticks_done=t + 1 if reason == "completed" else t,
-                                                reason=reason, detail=detail))
-    node.status(NodeState.DONE if reason == "completed" else NodeState.FAILED,
-                f"{reason} at t={t}; deadline misses {misses}. {detail}".strip())
-    if reason == "failed":
-        raise RunError(detail)
-    return 0 if reason == "completed" else 130
+    def _limit_ns(self, realtime_deadline_ns: int) -> int:
+        if self.clock.realtime:
+            return realtime_deadline_ns
+        return time.monotonic_ns() + int(self.reply_timeout_s * 1e9)
+
+    def _next(self, limit_ns: int):
+        """The next bus message before ``limit_ns`` (liveliness handled here), or None."""
+        while True:
+            item = self.node.next(max(0, limit_ns - time.monotonic_ns()) / 1e9)
+            if item is None or item[0] != "__alive__":
+                return item
+            self._alive(item[1])
+
+    def _late_reply(self, msg: ControllerReply) -> None:
+        """A reply after its grant's deadline: one miss with its lateness, sent next tick."""
+        self.overdue.discard((msg.loop, msg.t))
+        self.misses += 1
+        lateness = time.monotonic_ns() - self.clock.reply_deadline_ns(msg.t)
+        self._event(
+            msg.loop,
+            ChannelEventKind.DEADLINE_MISS,
+            f"reply of loop {msg.loop} to the grant at t={msg.t} arrived late",
+            lateness_ns=max(0, lateness),
+        )
+        self.late.append(msg)
+
+    # -- phases
+
+    def wait_ready(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not self.need <= self.alive:
+            item = self.node.next(max(0.0, deadline - time.monotonic()))
+            if item is None:
+                missing = ", ".join(sorted(self.need - self.alive))
+                raise RunError(f"timed out after {timeout_s:.0f} s waiting for: {missing}")
+            if item[0] == "__alive__":
+                self._alive(item[1])
+
+    def collect_replies(self, granted: tuple[int, ...]) -> dict[int, ControllerReply]:
+        t, waiting, replies = self.t, set(granted), {}
+        limit = self._limit_ns(self.clock.reply_deadline_ns(t))
+        while waiting:
+            item = self._next(limit)
+            if item is None:
+                if not self.clock.realtime:
+                    raise RunError(
+                        f"no reply from controller/{self.names[min(waiting)]} to "
+                        f"the grant at t={t} within {self.reply_timeout_s:.0f} s"
+                    )
+                self.overdue |= {(i, t) for i in waiting}  # counted when (if) they arrive
+                break
+            msg = item[1]
+            if isinstance(msg, ControllerReply):
+                if msg.t == t and msg.loop in waiting:
+                    waiting.discard(msg.loop)
+                    replies[msg.loop] = msg
+                else:
+                    self._late_reply(msg)
+        return replies
+
+    def collect_states(self) -> None:
+        t, L, states = self.t, len(self.names), set()
+        limit = self._limit_ns(self.clock.state_deadline_ns(t))
+        while len(states) < L:
+            item = self._next(limit)
+            if item is None:
+                missing = [i for i in range(L) if i not in states]
+                if not self.clock.realtime:
+                    raise RunError(
+                        f"no state from plant/{self.names[missing[0]]} for t={t} "
+                        f"within {self.reply_timeout_s:.0f} s"
+                    )
+                self.misses += len(missing)
+                for i in missing:
+                    self._event(
+                        i,
+                        ChannelEventKind.DEADLINE_MISS,
+                        f"plant of loop {i} did not report t={t} within the tick",
+                    )
+                return
+            msg = item[1]
+            if isinstance(msg, PlantState) and msg.t == t:
+                states.add(msg.loop)
+            elif isinstance(msg, ControllerReply):
+                self._late_reply(msg)
+
+    def tick(self, t: int) -> None:
+        self.t = t
+        if self.clock.realtime:
+            self.clock.wait_until(self.clock.tick_start_ns(t))
+        tick, evs = self.channel.begin(t, time.time_ns())
+        self.node.publish(self.k_tick, tick)
+        for ev in evs:
+            self.node.publish(self.k_event, ev)
+        late, self.late = self.late, []
+        for r in late:
+            self._submit(r)
+        replies = self.collect_replies(tick.granted)
+        for i in sorted(replies):
+            self._submit(replies[i])
+        self.node.publish(self.k_apply, self.channel.apply(t, time.time_ns()))
+        self.collect_states()
+
+    def _submit(self, reply: ControllerReply) -> None:
+        for ev in self.channel.submit(reply, self.t, time.time_ns()):
+            self.node.publish(self.k_event, ev)
+
+    def run(self, ready_timeout_s: float) -> int:
+        self.wait_ready(ready_timeout_s)
+        sc_, clock = self.scenario, self.clock
+        self.node.status(NodeState.RUNNING, f"{len(self.names)} loops, {self.ticks} ticks")
+        self.node.publish(
+            keys.run_start(self.run_id),
+            RunStart(
+                run_id=self.run_id,
+                scenario_path=sc_.path,
+                scenario_toml=sc_.text,
+                seed=sc_.run.seed,
+                mode="realtime" if clock.realtime else "lockstep",
+                ticks=self.ticks,
+                tick_period_ns=clock.period_ns,
+                loops=tuple(self.names),
+                versions=versions(),
+                stamp_ns=time.time_ns(),
+            ),
+        )
+        self.started = True
+        reason, detail = "completed", ""
+        clock.start()
+        try:
+            for t in range(self.ticks):
+                self.tick(t)
+        except Stop:
+            reason, detail = "interrupted", f"stopped by signal at t={self.t}"
+        except RunError as exc:
+            reason, detail = "failed", str(exc)
+        for loop, t in sorted(self.overdue):  # never arrived
+            self.misses += 1
+            self._event(
+                loop,
+                ChannelEventKind.DEADLINE_MISS,
+                f"reply of loop {loop} to the grant at t={t} never arrived",
+            )
+        done = self.t + 1 if reason == "completed" else self.t
+        self.node.publish(
+            keys.run_stop(self.run_id),
+            RunStop(stamp_ns=time.time_ns(), ticks_done=done, reason=reason, detail=detail),
+        )
+        self.node.status(
+            NodeState.DONE if reason == "completed" else NodeState.FAILED,
+            f"{reason} at t={self.t}; deadline misses {self.misses}. {detail}".strip(),
+        )
+        if reason == "failed":
+            raise RunError(detail)
+        return 0 if reason == "completed" else 130
+
+
+def serve(
+    *,
+    scenario: sc.Scenario,
+    run_id: str,
+    node: Node,
+    ticks: int,
+    clock: Clock,
+    ready_timeout_s: float = 60.0,
+    reply_timeout_s: float = 30.0,
+    recorder: bool = True,
+) -> int:
+    """Wait until every node is alive, run ``ticks`` ticks, publish RunStop; exit code."""
+    return SchedulerRun(
+        scenario=scenario,
+        run_id=run_id,
+        node=node,
+        ticks=ticks,
+        clock=clock,
+        reply_timeout_s=reply_timeout_s,
+        recorder=recorder,
+    ).run(ready_timeout_s)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -235,13 +328,26 @@ def main(argv: list[str] | None = None) -> int:
     add_network_flags(p)
     p.add_argument("--ticks", type=int, help="number of ticks (default: [run] ticks)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), help="default: [run] mode")
-    p.add_argument("--tick-period", type=float, metavar="S",
-                   help="real time tick period in seconds (default: [run] tick_period_s)")
-    p.add_argument("--deadline-fraction", type=float, default=0.5,
-                   help="real time: replies are due this fraction of a period after the tick")
+    p.add_argument(
+        "--tick-period",
+        type=float,
+        metavar="S",
+        help="real time tick period in seconds (default: [run] tick_period_s)",
+    )
+    p.add_argument(
+        "--deadline-fraction",
+        type=float,
+        default=0.5,
+        help="real time: replies are due this fraction of a period after the tick",
+    )
     p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S")
-    p.add_argument("--reply-timeout", type=float, default=30.0, metavar="S",
-                   help="lockstep: a missing reply or state is an error after this long")
+    p.add_argument(
+        "--reply-timeout",
+        type=float,
+        default=30.0,
+        metavar="S",
+        help="lockstep: a missing reply or state is an error after this long",
+    )
     p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s scheduler: %(message)s")
@@ -249,16 +355,28 @@ def main(argv: list[str] | None = None) -> int:
         scenario = sc.load(args.scenario)
         mode = args.clock or scenario.run.mode
         period = args.tick_period or scenario.run.tick_period_s
-        clock = Clock(period_ns=int(period * 1e9) if mode == "realtime" else 0,
-                      deadline_fraction=args.deadline_fraction)
-        with Node(role="scheduler", name="", run_id=keys.check_run_id(args.run_id),
-                  net=net_config(args), config_file=args.zenoh_config) as node:
+        clock = Clock(
+            period_ns=int(period * 1e9) if mode == "realtime" else 0,
+            deadline_fraction=args.deadline_fraction,
+        )
+        with Node(
+            role="scheduler",
+            name="",
+            run_id=keys.check_run_id(args.run_id),
+            net=net_config(args),
+            config_file=args.zenoh_config,
+        ) as node:
             try:
-                return serve(scenario=scenario, run_id=args.run_id, node=node,
-                             ticks=args.ticks or scenario.run.ticks, clock=clock,
-                             ready_timeout_s=args.ready_timeout,
-                             reply_timeout_s=args.reply_timeout,
-                             recorder=not args.no_recorder)
+                return serve(
+                    scenario=scenario,
+                    run_id=args.run_id,
+                    node=node,
+                    ticks=args.ticks or scenario.run.ticks,
+                    clock=clock,
+                    ready_timeout_s=args.ready_timeout,
+                    reply_timeout_s=args.reply_timeout,
+                    recorder=not args.no_recorder,
+                )
             except Stop:
                 node.status(NodeState.FAILED, "interrupted before the run started")
                 return 130
