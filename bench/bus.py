@@ -42,9 +42,11 @@ def add_arguments(p) -> None:
 
 
 def trivial_scenario(n_loops: int, ticks: int) -> sc.Scenario:
-    text = (f"[run]\nticks = {ticks}\n[channel]\nschedule = \"all\"\n"
-            "[models.scalar]\nkind = \"linear\"\nA = [[1.2]]\nB = [[1.0]]\n"
-            + "".join(TRIVIAL_LOOP.format(i=i) for i in range(n_loops)))
+    text = (
+        f'[run]\nticks = {ticks}\n[channel]\nschedule = "all"\n'
+        '[models.scalar]\nkind = "linear"\nA = [[1.2]]\nB = [[1.0]]\n'
+        + "".join(TRIVIAL_LOOP.format(i=i) for i in range(n_loops))
+    )
     return sc.loads(text, source=f"<trivial x{n_loops}>")
 
 
@@ -69,8 +71,13 @@ def _bus(scenario: sc.Scenario, out: Path, *, group: bool) -> dict:
     if rep.returncode != 0:
         raise RuntimeError(rep.message)
     span, n = tick_span_s(out)
-    return {"ticks": n, "ticking_s": span, "startup_s": rep.startup_s, "total_s": total,
-            "ticks_per_s": n / span}
+    return {
+        "ticks": n,
+        "ticking_s": span,
+        "startup_s": rep.startup_s,
+        "total_s": total,
+        "ticks_per_s": n / span,
+    }
 
 
 def run(args) -> dict:
@@ -96,9 +103,12 @@ def run(args) -> dict:
         r = simulate(s)
         sim_s = (time.perf_counter_ns() - t) / 1e9
         b = _bus(s, tmp / f"trivial-{n}.mcap", group=True)
-        out["scaling"][str(n)] = {**b, "simulate_ticks_per_s": args.ticks / sim_s,
-                                  "us_per_loop_tick": 1e6 * b["ticking_s"] / (b["ticks"] * n),
-                                  "solves": sum(lr.solves for lr in r.loops.values())}
+        out["scaling"][str(n)] = {
+            **b,
+            "simulate_ticks_per_s": args.ticks / sim_s,
+            "us_per_loop_tick": 1e6 * b["ticking_s"] / (b["ticks"] * n),
+            "solves": sum(lr.solves for lr in r.loops.values()),
+        }
     out["one_loop_ticks_per_s"] = out["scaling"].get("1", {}).get("ticks_per_s")
     out["target_one_loop_ticks_per_s"] = 1000
     return out
@@ -119,8 +129,12 @@ def report(res: dict) -> str:
         f"  {'loops':>5} {'bus ticks/s':>12} {'us/loop/tick':>13} {'sim ticks/s':>12}",
     ]
     for n, s in res["scaling"].items():
-        lines.append(f"  {n:>5} {s['ticks_per_s']:12.0f} {s['us_per_loop_tick']:13.1f} "
-                     f"{s['simulate_ticks_per_s']:12.0f}")
-    lines.append(f"  one loop: {res['one_loop_ticks_per_s']:.0f} ticks/s "
-                 f"(target >= {res['target_one_loop_ticks_per_s']})")
+        lines.append(
+            f"  {n:>5} {s['ticks_per_s']:12.0f} {s['us_per_loop_tick']:13.1f} "
+            f"{s['simulate_ticks_per_s']:12.0f}"
+        )
+    lines.append(
+        f"  one loop: {res['one_loop_ticks_per_s']:.0f} ticks/s "
+        f"(target >= {res['target_one_loop_ticks_per_s']})"
+    )
     return "\n".join(lines)

@@ -56,9 +56,22 @@ class Policy:
 
     def _ocp(self, H: int, *, contraction: bool, soft: bool = False, name: str) -> Ocp:
         lp = self.loop
-        return Ocp(g=self.model.g, V=self.V, n=lp.n, m=lp.m, H=H, contraction=contraction,
-                   u_min=lp.u_min, u_max=lp.u_max, x_min=lp.x_min, x_max=lp.x_max,
-                   soft=soft, penalty=lp.soft_penalty, solver=self.solver, name=name)
+        return Ocp(
+            g=self.model.g,
+            V=self.V,
+            n=lp.n,
+            m=lp.m,
+            H=H,
+            contraction=contraction,
+            u_min=lp.u_min,
+            u_max=lp.u_max,
+            x_min=lp.x_min,
+            x_max=lp.x_max,
+            soft=soft,
+            penalty=lp.soft_penalty,
+            solver=self.solver,
+            name=name,
+        )
 
     def on_grant(self, t: int, x: np.ndarray) -> Decision:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -82,8 +95,9 @@ class Policy:
     def _soft(self, ocp: Ocp) -> Ocp:
         """The soft-constrained twin of a contractive OCP, built on first need."""
         if ocp.H not in self._softs:
-            self._softs[ocp.H] = self._ocp(ocp.H, contraction=True, soft=True,
-                                           name=f"{ocp.problem}-soft")
+            self._softs[ocp.H] = self._ocp(
+                ocp.H, contraction=True, soft=True, name=f"{ocp.problem}-soft"
+            )
         return self._softs[ocp.H]
 
     def _contractive(self, t: int, x: np.ndarray, ocp: Ocp, warm) -> Decision:
@@ -99,11 +113,15 @@ class Policy:
         ssol = self._soft(ocp).solve(x, bound=bound, t=t, warm=warm)
         if np.isfinite(ssol.u).all():
             self.plan, self.plan_t0 = ssol.u, t
-            status = (SolveStatus.OPTIMAL if ssol.status == SolveStatus.OPTIMAL
-                      else SolveStatus.INFEASIBLE_SOFT)
+            status = (
+                SolveStatus.OPTIMAL
+                if ssol.status == SolveStatus.OPTIMAL
+                else SolveStatus.INFEASIBLE_SOFT
+            )
             return Decision(t=t, u=ssol.u, status=status, solution=ssol)
-        return Decision(t=t, u=np.zeros((1, self.loop.m)), status=SolveStatus.SOLVER_FAILED,
-                        solution=sol)
+        return Decision(
+            t=t, u=np.zeros((1, self.loop.m)), status=SolveStatus.SOLVER_FAILED, solution=sol
+        )
 
     def _new_block(self, t: int, x: np.ndarray) -> bool:
         if self.t_block is None or t >= self.t_block + self.loop.M:
@@ -122,8 +140,7 @@ class Algorithm1(Policy):
 
     def on_grant(self, t: int, x: np.ndarray) -> Decision:
         if not self._new_block(t, x):
-            return Decision(t=t, u=None, status=SolveStatus.UNSPECIFIED,
-                            solution=None)
+            return Decision(t=t, u=None, status=SolveStatus.UNSPECIFIED, solution=None)
         return self._contractive(t, x, self.ocp1, None)
 
 
@@ -133,8 +150,10 @@ class Algorithm2(Policy):
     def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
         super().__init__(loop, solver=solver)
         M = loop.M
-        self.ocps = {h: self._ocp(h, contraction=True, name="OCP-1" if h == M else f"OCP-2_{h}")
-                     for h in range(1, M + 1)}
+        self.ocps = {
+            h: self._ocp(h, contraction=True, name="OCP-1" if h == M else f"OCP-2_{h}")
+            for h in range(1, M + 1)
+        }
 
     def on_grant(self, t: int, x: np.ndarray) -> Decision:
         new = self._new_block(t, x)
@@ -157,8 +176,9 @@ class Algorithm3(Policy):
         k = t - self.plan_t0
         if self.plan is not None and 0 <= k < self.plan.shape[0]:
             return Decision(t=t, u=self.plan[k:], status=SolveStatus.INFEASIBLE_TAIL, solution=sol)
-        return Decision(t=t, u=np.zeros((1, self.loop.m)), status=SolveStatus.SOLVER_FAILED,
-                        solution=sol)
+        return Decision(
+            t=t, u=np.zeros((1, self.loop.m)), status=SolveStatus.SOLVER_FAILED, solution=sol
+        )
 
 
 def make_policy(loop: LoopSpec, *, solver: str = "sqp") -> Policy:

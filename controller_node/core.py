@@ -29,13 +29,37 @@ def reply_of(loop: LoopSpec, d: Decision, stamp_ns: int) -> ControllerReply:
     stats = None
     if d.solution is not None:
         s = d.solution
-        stats = SolverStats(status=s.status, iterations=s.iterations,
-                            solve_time_ns=s.solve_time_ns, objective=s.cost, slack=s.slack,
-                            problem=s.problem, horizon=s.u.shape[0])
+        stats = SolverStats(
+            status=s.status,
+            iterations=s.iterations,
+            solve_time_ns=s.solve_time_ns,
+            objective=s.cost,
+            slack=s.slack,
+            problem=s.problem,
+            horizon=s.u.shape[0],
+        )
     if d.unused:
-        return ControllerReply(loop=loop.index, t=d.t, stamp_ns=stamp_ns,
-                               kind=ReplyKind.UNUSED_GRANT, sequence=None, stats=None)
-    seq = ControlSequence(loop=loop.index, t_sent=d.t, t0=d.t, m=loop.m,
-                          u=tuple(float(v) for v in d.u.reshape(-1)), status=d.status)
-    return ControllerReply(loop=loop.index, t=d.t, stamp_ns=stamp_ns, kind=ReplyKind.SEQUENCE,
-                           sequence=seq, stats=stats)
+        return ControllerReply(
+            loop=loop.index,
+            t=d.t,
+            stamp_ns=stamp_ns,
+            kind=ReplyKind.UNUSED_GRANT,
+            sequence=None,
+            stats=None,
+        )
+    seq = ControlSequence(
+        loop=loop.index,
+        t_sent=d.t,
+        t0=d.t,
+        m=loop.m,
+        u=tuple(float(v) for v in d.u.reshape(-1)),
+        status=d.status,
+    )
+    return ControllerReply(
+        loop=loop.index,
+        t=d.t,
+        stamp_ns=stamp_ns,
+        kind=ReplyKind.SEQUENCE,
+        sequence=seq,
+        stats=stats,
+    )

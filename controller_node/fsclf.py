@@ -104,8 +104,12 @@ def certify(loop: LoopSpec, *, max_M: int = 10, samples: int = 64, seed: int = 0
 
 def exact_applies(loop: LoopSpec) -> bool:
     """The eigenvalue formula is a proof only for linear, unconstrained, quadratic loops."""
-    return (loop.model.is_linear and loop.P is not None
-            and not loop.has_input_bounds and not loop.has_state_bounds)
+    return (
+        loop.model.is_linear
+        and loop.P is not None
+        and not loop.has_input_bounds
+        and not loop.has_state_bounds
+    )
 
 
 def is_fsclf(loop: LoopSpec, M: int, *, samples: int = 64, seed: int = 0) -> bool:
@@ -147,9 +151,19 @@ def _block_ocp(loop: LoopSpec, M: int):
     from plant_node.models import compile_model
 
     model = compile_model(loop.model)
-    return Ocp(g=model.g, V=make_V(loop), n=loop.n, m=loop.m, H=M, contraction=True,
-               u_min=loop.u_min, u_max=loop.u_max, x_min=loop.x_min, x_max=loop.x_max,
-               name="OCP-1")
+    return Ocp(
+        g=model.g,
+        V=make_V(loop),
+        n=loop.n,
+        m=loop.m,
+        H=M,
+        contraction=True,
+        u_min=loop.u_min,
+        u_max=loop.u_max,
+        x_min=loop.x_min,
+        x_max=loop.x_max,
+        name="OCP-1",
+    )
 
 
 def _certify_sampled(loop: LoopSpec, *, max_M: int, samples: int, seed: int) -> Certificate:
@@ -159,9 +173,11 @@ def _certify_sampled(loop: LoopSpec, *, max_M: int, samples: int, seed: int) -> 
         if cert.feasible_fraction[M] == 1.0:
             cert.smallest_M = M
             break
-    cert.note = (f"OCP-1 feasible from all {samples} sampled states on V(x)=1 "
-                 "(evidence, not proof)" if cert.smallest_M else
-                 f"no M <= {max_M} feasible from all {samples} sampled states")
+    cert.note = (
+        f"OCP-1 feasible from all {samples} sampled states on V(x)=1 (evidence, not proof)"
+        if cert.smallest_M
+        else f"no M <= {max_M} feasible from all {samples} sampled states"
+    )
     return cert
 
 

@@ -23,8 +23,9 @@ from schemas.messages import Measurement, NodeState, RunStop
 log = logging.getLogger(__name__)
 
 
-def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node,
-          solver: str = "sqp") -> int:
+def serve(
+    *, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node, solver: str = "sqp"
+) -> int:
     hosted = [scenario.loop(n) for n in loops]
     ctrls = {lp.index: ControllerLoop(lp, solver=solver) for lp in hosted}
     k_reply = {lp.index: keys.reply(run_id, lp.name) for lp in hosted}
@@ -43,8 +44,10 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node,
             _, msg = item
             if isinstance(msg, Measurement):
                 if msg.loop not in ctrls:
-                    node.protocol_error(keys.measurement(run_id, "?"),
-                                        f"measurement for loop index {msg.loop} not hosted here")
+                    node.protocol_error(
+                        keys.measurement(run_id, "?"),
+                        f"measurement for loop index {msg.loop} not hosted here",
+                    )
                     continue
                 reply = ctrls[msg.loop].on_measurement(msg, time.time_ns())
                 node.publish(k_reply[msg.loop], reply)
@@ -62,8 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     add_network_flags(p)
     p.add_argument("--solver", choices=("sqp", "ipopt"), default="sqp")
     args = p.parse_args(argv)
-    return run_node(args, role="controller",
-                    serve_fn=lambda **kw: serve(**kw, solver=args.solver))
+    return run_node(args, role="controller", serve_fn=lambda **kw: serve(**kw, solver=args.solver))
 
 
 def entry() -> None:

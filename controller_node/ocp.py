@@ -166,13 +166,24 @@ class Ocp:
         self._ubg_relaxed = self._ubg.copy()
         if self.contraction:
             self._ubg_relaxed[-1] = inf
-        nlp = {"x": ca.vertcat(*w), "p": p, "f": cost,
-               "g": ca.vertcat(*g_con) if g_con else sym(0, 1)}
+        nlp = {
+            "x": ca.vertcat(*w),
+            "p": p,
+            "f": cost,
+            "g": ca.vertcat(*g_con) if g_con else sym(0, 1),
+        }
         tag = "".join(c if c.isalnum() else "_" for c in self.problem)
         self._ipopt = ca.nlpsol(f"{tag}_ipopt", "ipopt", nlp, _IPOPT_OPTS)
-        self._sqp = ca.nlpsol(f"{tag}_sqp", "sqpmethod", nlp, _SQP_OPTS) if solver == "sqp" else None
-        self._traj = ca.Function(f"{tag}_traj", [ca.vec(U), p],
-                                 [ca.horzcat(*xs).T, vH, traj_cost], ["u", "p"], ["x", "vH", "cost"])
+        self._sqp = (
+            ca.nlpsol(f"{tag}_sqp", "sqpmethod", nlp, _SQP_OPTS) if solver == "sqp" else None
+        )
+        self._traj = ca.Function(
+            f"{tag}_traj",
+            [ca.vec(U), p],
+            [ca.horzcat(*xs).T, vH, traj_cost],
+            ["u", "p"],
+            ["x", "vH", "cost"],
+        )
 
     def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
         """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
@@ -186,8 +197,9 @@ class Ocp:
         used = "sqp"
         if self._sqp is not None:
             if warm is None and self.contraction:
-                r = self._sqp(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw,
-                              lbg=self._lbg, ubg=self._ubg_relaxed)
+                r = self._sqp(
+                    x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg_relaxed
+                )
                 iters += int(self._sqp.stats().get("iter_count", 0))
                 w0 = r["x"]
             r = self._sqp(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
@@ -217,14 +229,26 @@ class Ocp:
         slack = bound - vH if self.contraction else math.inf
         feasible = self._feasible(x, u, slack, bound)
         if success and feasible:
-            status = SolveStatus.INFEASIBLE_SOFT if self.soft and slack < -FEAS_TOL else (
-                SolveStatus.OPTIMAL)
+            status = (
+                SolveStatus.INFEASIBLE_SOFT
+                if self.soft and slack < -FEAS_TOL
+                else (SolveStatus.OPTIMAL)
+            )
         elif self.soft and np.isfinite(u).all() and self._feasible(x, u, math.inf, bound):
             status = SolveStatus.INFEASIBLE_SOFT
         else:
             status = SolveStatus.INFEASIBLE_TAIL if self.contraction else SolveStatus.SOLVER_FAILED
-        return OcpSolution(u=u, x=x, cost=float(cost), status=status, iterations=iters,
-                           solve_time_ns=elapsed, slack=slack, problem=self.problem, solver=used)
+        return OcpSolution(
+            u=u,
+            x=x,
+            cost=float(cost),
+            status=status,
+            iterations=iters,
+            solve_time_ns=elapsed,
+            slack=slack,
+            problem=self.problem,
+            solver=used,
+        )
 
     def _point_ok(self, r, p: np.ndarray, bound: float) -> bool:
         u = np.asarray(r["x"], float).reshape(-1)[: self.m * self.H].reshape(self.H, self.m)
@@ -250,7 +274,8 @@ class Ocp:
         hi = self._ubw[: u.size].reshape(u.shape)
         box_tol = FEAS_TOL * np.maximum(1.0, np.abs(u))
         return bool(((u >= lo - box_tol) & (u <= hi + box_tol)).all()) and (
-            not self.state_bounds or self._states_ok(x))
+            not self.state_bounds or self._states_ok(x)
+        )
 
     def _states_ok(self, x: np.ndarray) -> bool:
         lo = self._lbg[: self.n * self.H].reshape(self.H, self.n)

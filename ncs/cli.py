@@ -22,7 +22,15 @@ EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 # Sub-commands that live in their own module: each has ``register(subparsers)`` which adds
 # its parser with ``set_defaults(func=...)``; ``func(args) -> int``.
-COMMAND_MODULES: tuple[str, ...] = ("ncs.launcher", "ncs.export", "ncs.sweep", "ncs.router", "ncs.inspect", "ncs.view", "ncs.plot")  # noqa: E501
+COMMAND_MODULES: tuple[str, ...] = (
+    "ncs.launcher",
+    "ncs.export",
+    "ncs.sweep",
+    "ncs.router",
+    "ncs.inspect",
+    "ncs.view",
+    "ncs.plot",
+)  # noqa: E501
 
 
 def _positive_int(text: str) -> int:
@@ -48,19 +56,31 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scenario", type=Path, help="scenario TOML file")
     s.add_argument("--ticks", type=_positive_int, help="number of ticks (default: [run] ticks)")
     s.add_argument("--csv", metavar="PATH", help="write one row per loop and tick ('-' = stdout)")
-    s.add_argument("--out", type=Path, metavar="RUN.mcap",
-                   help="record the messages that would have crossed the bus to MCAP")
+    s.add_argument(
+        "--out",
+        type=Path,
+        metavar="RUN.mcap",
+        help="record the messages that would have crossed the bus to MCAP",
+    )
     s.add_argument("--loops", help="comma-separated loop names to run (default: all)")
-    s.add_argument("--solver", choices=("sqp", "ipopt"), default="sqp",
-                   help="NLP solver (default sqp: sqpmethod+qrqp with IPOPT fallback)")
+    s.add_argument(
+        "--solver",
+        choices=("sqp", "ipopt"),
+        default="sqp",
+        help="NLP solver (default sqp: sqpmethod+qrqp with IPOPT fallback)",
+    )
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
 
     c = sub.add_parser("certify", help="smallest M for which each loop's V is an M-step fs-CLF")
     c.add_argument("scenario", type=Path)
     c.add_argument("--max-M", type=_positive_int, default=10, help="largest M to try (10)")
-    c.add_argument("--samples", type=_positive_int, default=64,
-                   help="sampled states per M when no exact formula applies (64)")
+    c.add_argument(
+        "--samples",
+        type=_positive_int,
+        default=64,
+        help="sampled states per M when no exact formula applies (64)",
+    )
     c.add_argument("--json", action="store_true", help="print a JSON object")
     c.set_defaults(func=cmd_certify)
     import importlib
@@ -116,8 +136,9 @@ def _subset(scenario: sc.Scenario, loops: str | None) -> sc.Scenario:
     keep = scenario.select([n.strip() for n in loops.split(",") if n.strip()])
     old_to_new = {lp.index: i for i, lp in enumerate(keep)}
     new_loops = tuple(replace(lp, index=i) for i, lp in enumerate(keep))
-    slots = tuple(tuple(old_to_new[i] for i in slot if i in old_to_new)
-                  for slot in scenario.channel.slots)
+    slots = tuple(
+        tuple(old_to_new[i] for i in slot if i in old_to_new) for slot in scenario.channel.slots
+    )
     return replace(scenario, loops=new_loops, channel=replace(scenario.channel, slots=slots))
 
 
@@ -134,16 +155,24 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         writer, emit = simulation_writer(args.out, scenario, ticks=T)
     bar = _progress(T, "simulate", disabled=args.no_progress or args.csv == "-")
     try:
-        res = simulate(scenario, ticks=T, emit=emit, solver=args.solver,
-                       progress=(lambda t: bar.update(1)) if bar else None)
+        res = simulate(
+            scenario,
+            ticks=T,
+            emit=emit,
+            solver=args.solver,
+            progress=(lambda t: bar.update(1)) if bar else None,
+        )
     finally:
         if bar:
             bar.close()
         if writer is not None:
             writer.close()
     if args.csv:
-        write_csv(args.csv, {lp.index: lp.name for lp in scenario.loops},
-                  [s for r in res.loops.values() for s in r.states])
+        write_csv(
+            args.csv,
+            {lp.index: lp.name for lp in scenario.loops},
+            [s for r in res.loops.values() for s in r.states],
+        )
     if args.csv != "-":
         print(summary_text(res))
         if args.out:
@@ -164,9 +193,18 @@ def write_csv(dest: str, names: dict[int, str], states) -> None:
         w.writerow(csv_header(n, m))
         for s, row in zip(rows, csv_rows(names, rows), strict=True):
             lp_n, lp_m = len(s.x), len(s.u)
-            xs, us = row[2:2 + lp_n], row[2 + lp_n:2 + lp_n + lp_m]
-            w.writerow([row[0], row[1], *xs, *[""] * (n - lp_n), *us, *[""] * (m - lp_m),
-                        *row[2 + lp_n + lp_m:]])
+            xs, us = row[2 : 2 + lp_n], row[2 + lp_n : 2 + lp_n + lp_m]
+            w.writerow(
+                [
+                    row[0],
+                    row[1],
+                    *xs,
+                    *[""] * (n - lp_n),
+                    *us,
+                    *[""] * (m - lp_m),
+                    *row[2 + lp_n + lp_m :],
+                ]
+            )
     finally:
         if fh is not sys.stdout:
             fh.close()
@@ -175,17 +213,23 @@ def write_csv(dest: str, names: dict[int, str], states) -> None:
 def summary_text(res) -> str:
     import numpy as np
 
-    lines = [f"{res.scenario.path}: {res.ticks} ticks, {len(res.loops)} loops, "
-             f"{res.wall_ns / 1e6:.0f} ms"]
-    lines.append(f"{'loop':<18} {'alg':>3} {'M':>3} {'solves':>6} {'infeas':>6} {'underrun':>8} "
-                 f"{'max|x| after 1st block':>24} {'final V':>10}")
+    lines = [
+        f"{res.scenario.path}: {res.ticks} ticks, {len(res.loops)} loops, "
+        f"{res.wall_ns / 1e6:.0f} ms"
+    ]
+    lines.append(
+        f"{'loop':<18} {'alg':>3} {'M':>3} {'solves':>6} {'infeas':>6} {'underrun':>8} "
+        f"{'max|x| after 1st block':>24} {'final V':>10}"
+    )
     for lp in res.scenario.loops:
         r = res.loops[lp.name]
-        xs = np.array([s.x for s in r.states[lp.M:]]) if len(r.states) > lp.M else np.zeros((1, 1))
+        xs = np.array([s.x for s in r.states[lp.M :]]) if len(r.states) > lp.M else np.zeros((1, 1))
         mx = np.abs(xs).max(axis=0)
-        lines.append(f"{lp.name:<18} {lp.algorithm:>3} {lp.M:>3} {r.solves:>6} {r.infeasible:>6} "
-                     f"{r.underruns:>8} {'[' + ', '.join(f'{v:.3g}' for v in mx) + ']':>24} "
-                     f"{r.states[-1].v:>10.3g}")
+        lines.append(
+            f"{lp.name:<18} {lp.algorithm:>3} {lp.M:>3} {r.solves:>6} {r.infeasible:>6} "
+            f"{r.underruns:>8} {'[' + ', '.join(f'{v:.3g}' for v in mx) + ']':>24} "
+            f"{r.states[-1].v:>10.3g}"
+        )
     return "\n".join(lines)
 
 
@@ -193,16 +237,17 @@ def cmd_certify(args: argparse.Namespace) -> int:
     from controller_node.fsclf import certify, is_fsclf
 
     scenario = load_scenario(args.scenario)
-    certs = {lp.name: certify(lp, max_M=args.max_M, samples=args.samples,
-                              seed=scenario.run.seed) for lp in scenario.loops}
+    certs = {
+        lp.name: certify(lp, max_M=args.max_M, samples=args.samples, seed=scenario.run.seed)
+        for lp in scenario.loops
+    }
     if args.json:
         out = {"loops": {}}
         for lp in scenario.loops:
             d = certs[lp.name].to_json()
             d["c"] = lp.c
             d["M"] = lp.M
-            d["certified_for_M"] = is_fsclf(lp, lp.M, samples=args.samples,
-                                            seed=scenario.run.seed)
+            d["certified_for_M"] = is_fsclf(lp, lp.M, samples=args.samples, seed=scenario.run.seed)
             out["loops"][lp.name] = d
         print(json.dumps(out, indent=2))
         return EXIT_OK

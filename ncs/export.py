@@ -13,8 +13,12 @@ from schemas.messages import PlantState, decode
 def register(sub) -> None:
     p = sub.add_parser("export", help="export a recorded run (bus or in-process) as CSV")
     p.add_argument("recording", type=Path, help="MCAP file written by ncs run or ncs simulate")
-    p.add_argument("--csv", required=True, metavar="PATH",
-                   help="CSV file ('-' = stdout), columns as ncs simulate --csv")
+    p.add_argument(
+        "--csv",
+        required=True,
+        metavar="PATH",
+        help="CSV file ('-' = stdout), columns as ncs simulate --csv",
+    )
     p.set_defaults(func=cmd_export)
 
 

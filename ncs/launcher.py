@@ -73,19 +73,35 @@ def register(sub) -> None:
     p.add_argument("--ticks", type=int, help="number of ticks (default: [run] ticks)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), help="clock (default: [run] mode)")
     p.add_argument("--tick-period", type=float, metavar="S", help="real time period (s)")
-    p.add_argument("--connect", metavar="ENDPOINT",
-                   help="use a Zenoh router (client mode), e.g. tcp/127.0.0.1:7447")
-    p.add_argument("--group", action="store_true",
-                   help="all plants in one process and all controllers in another")
+    p.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="use a Zenoh router (client mode), e.g. tcp/127.0.0.1:7447",
+    )
+    p.add_argument(
+        "--group",
+        action="store_true",
+        help="all plants in one process and all controllers in another",
+    )
     p.add_argument("--run-id", help="run id (default: a new unique one)")
     p.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file for every process")
-    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
-                   help="give up on a run that has not ended after this long (600)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="give up on a run that has not ended after this long (600)",
+    )
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--rerun", nargs="?", const="spawn", metavar="URL",
-                   help="stream the run live to a Rerun viewer (spawned, or at URL such as "
-                   "rerun+http://127.0.0.1:9876/proxy); fed by the recorder, so it cannot "
-                   "change the loops' timing")
+    p.add_argument(
+        "--rerun",
+        nargs="?",
+        const="spawn",
+        metavar="URL",
+        help="stream the run live to a Rerun viewer (spawned, or at URL such as "
+        "rerun+http://127.0.0.1:9876/proxy); fed by the recorder, so it cannot "
+        "change the loops' timing",
+    )
     p.set_defaults(func=cmd_run)
 
 
@@ -104,32 +120,69 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     previous = signal.signal(signal.SIGTERM, on_term)
     try:
-        rep = launch(scenario, out=out, ticks=args.ticks, mode=args.mode,
-                 tick_period=args.tick_period, connect=args.connect, group=args.group,
-                 run_id=args.run_id, zenoh_config=args.zenoh_config, timeout_s=args.timeout,
-                 progress=not args.no_progress, rerun=args.rerun)
+        rep = launch(
+            scenario,
+            out=out,
+            ticks=args.ticks,
+            mode=args.mode,
+            tick_period=args.tick_period,
+            connect=args.connect,
+            group=args.group,
+            run_id=args.run_id,
+            zenoh_config=args.zenoh_config,
+            timeout_s=args.timeout,
+            progress=not args.no_progress,
+            rerun=args.rerun,
+        )
     finally:
         signal.signal(signal.SIGTERM, previous)
     if rep.returncode == 0:
-        print(f"ncs run: {rep.ticks_seen} ticks of {len(scenario.loops)} loops in "
-              f"{rep.wall_s:.2f} s (start-up {rep.startup_s:.2f} s), recorded {rep.out}")
+        print(
+            f"ncs run: {rep.ticks_seen} ticks of {len(scenario.loops)} loops in "
+            f"{rep.wall_s:.2f} s (start-up {rep.startup_s:.2f} s), recorded {rep.out}"
+        )
     else:
         print(f"ncs run: {rep.message}", file=sys.stderr)
     return rep.returncode
 
 
-def _node_argv(module: str, scenario_path: str, run_id: str, net: NetConfig,
-               extra: list[str], zenoh_config: str | None) -> list[str]:
-    argv = [sys.executable, "-m", module, "--scenario", scenario_path, "--run-id", run_id,
-            *net.argv(), *extra]
+def _node_argv(
+    module: str,
+    scenario_path: str,
+    run_id: str,
+    net: NetConfig,
+    extra: list[str],
+    zenoh_config: str | None,
+) -> list[str]:
+    argv = [
+        sys.executable,
+        "-m",
+        module,
+        "--scenario",
+        scenario_path,
+        "--run-id",
+        run_id,
+        *net.argv(),
+        *extra,
+    ]
     if zenoh_config:
         argv += ["--zenoh-config", zenoh_config]
     return argv
 
 
-def plan(scenario: sc.Scenario, *, run_id: str, net: NetConfig, out: Path, ticks: int,
-         mode: str, tick_period: float | None, group: bool,
-         zenoh_config: str | None = None, rerun: str | None = None) -> list[Child]:
+def plan(
+    scenario: sc.Scenario,
+    *,
+    run_id: str,
+    net: NetConfig,
+    out: Path,
+    ticks: int,
+    mode: str,
+    tick_period: float | None,
+    group: bool,
+    zenoh_config: str | None = None,
+    rerun: str | None = None,
+) -> list[Child]:
     """The processes of a run, in start order (recorder first, scheduler last)."""
     path = scenario.path
     names = [lp.name for lp in scenario.loops]
@@ -142,8 +195,7 @@ def plan(scenario: sc.Scenario, *, run_id: str, net: NetConfig, out: Path, ticks
     for role, module in (("plant", "plant_node"), ("controller", "controller_node")):
         for g in groups:
             label = f"{role}/{g[0]}" if len(g) == 1 else f"{role}/all"
-            kids.append(Child(label, _node_argv(module, extra=["--loops", ",".join(g)],
-                                                **common)))
+            kids.append(Child(label, _node_argv(module, extra=["--loops", ",".join(g)], **common)))
     sched = ["--ticks", str(ticks), "--clock", mode]
     if tick_period:
         sched += ["--tick-period", str(tick_period)]
@@ -151,12 +203,24 @@ def plan(scenario: sc.Scenario, *, run_id: str, net: NetConfig, out: Path, ticks
     return kids
 
 
-def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: str | None = None,
-           tick_period: float | None = None, connect: str | None = None, group: bool = False,
-           run_id: str | None = None, zenoh_config: str | None = None,
-           timeout_s: float = 600.0, progress: bool = False,
-           env: dict[str, str] | None = None, port: int | None = None,
-           hub_mode: str = "peer", rerun: str | None = None) -> RunReport:
+def launch(
+    scenario: sc.Scenario,
+    *,
+    out: Path,
+    ticks: int | None = None,
+    mode: str | None = None,
+    tick_period: float | None = None,
+    connect: str | None = None,
+    group: bool = False,
+    run_id: str | None = None,
+    zenoh_config: str | None = None,
+    timeout_s: float = 600.0,
+    progress: bool = False,
+    env: dict[str, str] | None = None,
+    port: int | None = None,
+    hub_mode: str = "peer",
+    rerun: str | None = None,
+) -> RunReport:
     """Run ``scenario`` as processes; ``port``: the hub's port on 127.0.0.1 (default: free)."""
     run_id = keys.check_run_id(run_id or keys.new_run_id())
     ticks = ticks or scenario.run.ticks
@@ -166,8 +230,18 @@ def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: 
     session, node_net = _open_hub(connect, port, zenoh_config, hub_mode)
     logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
     scenario = _on_disk(scenario, logdir)
-    kids = plan(scenario, run_id=run_id, net=node_net, out=out, ticks=ticks, mode=mode,
-                tick_period=tick_period, group=group, zenoh_config=zenoh_config, rerun=rerun)
+    kids = plan(
+        scenario,
+        run_id=run_id,
+        net=node_net,
+        out=out,
+        ticks=ticks,
+        mode=mode,
+        tick_period=tick_period,
+        group=group,
+        zenoh_config=zenoh_config,
+        rerun=rerun,
+    )
     t_start = time.monotonic()
     ticks_seen = [-1]
     first_tick = [0.0]
@@ -194,9 +268,14 @@ def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: 
             for k in kids:
                 k.err_path = logdir / (k.name.replace("/", "_") + ".log")
                 with open(k.err_path, "wb") as err:
-                    k.proc = subprocess.Popen(k.argv, stdout=err, stderr=subprocess.STDOUT,
-                                              stdin=subprocess.DEVNULL, env=child_env,
-                                              start_new_session=True)
+                    k.proc = subprocess.Popen(
+                        k.argv,
+                        stdout=err,
+                        stderr=subprocess.STDOUT,
+                        stdin=subprocess.DEVNULL,
+                        env=child_env,
+                        start_new_session=True,
+                    )
                 k.started_ns = time.monotonic_ns()
             rc, message = _supervise(kids, timeout_s=timeout_s)
         except KeyboardInterrupt as exc:
@@ -213,9 +292,16 @@ def launch(scenario: sc.Scenario, *, out: Path, ticks: int | None = None, mode: 
     codes = {k.name: (k.proc.returncode if k.proc else -1) for k in kids}
     if rc == 0 and not out.exists():
         rc, message = 1, f"recorder wrote no file {out}"
-    return RunReport(out=out, run_id=run_id, returncode=rc, ticks_seen=ticks_seen[0] + 1,
-                     wall_s=wall - startup if first_tick[0] else wall, startup_s=startup,
-                     children=codes, message=message)
+    return RunReport(
+        out=out,
+        run_id=run_id,
+        returncode=rc,
+        ticks_seen=ticks_seen[0] + 1,
+        wall_s=wall - startup if first_tick[0] else wall,
+        startup_s=startup,
+        children=codes,
+        message=message,
+    )
 
 
 def _on_disk(scenario: sc.Scenario, logdir: Path) -> sc.Scenario:
@@ -231,8 +317,9 @@ def _on_disk(scenario: sc.Scenario, logdir: Path) -> sc.Scenario:
     return sc.load(copy)
 
 
-def _open_hub(connect: str | None, port: int | None, zenoh_config: str | None,
-              hub_mode: str = "peer"):
+def _open_hub(
+    connect: str | None, port: int | None, zenoh_config: str | None, hub_mode: str = "peer"
+):
     """The launcher's own session and the network settings of its children.
 
     With a router (``connect``) everybody is a client of it. Otherwise the launcher listens
@@ -245,14 +332,14 @@ def _open_hub(connect: str | None, port: int | None, zenoh_config: str | None,
     for attempt in range(5):
         hub = f"tcp/127.0.0.1:{port or free_port()}"
         try:
-            session = open_session(NetConfig(listen=(hub,), mode=hub_mode),
-                                   config_file=zenoh_config)
+            session = open_session(
+                NetConfig(listen=(hub,), mode=hub_mode), config_file=zenoh_config
+            )
         except ConfigError:
             if port or attempt == 4:
                 raise
             continue
-        return session, NetConfig(connect=(hub,), mode="client" if hub_mode == "router" else
-                                  "peer")
+        return session, NetConfig(connect=(hub,), mode="client" if hub_mode == "router" else "peer")
     raise AssertionError("unreachable")
 
 
@@ -275,8 +362,10 @@ def _supervise(kids: list[Child], *, timeout_s: float) -> tuple[int, str]:
             tail = by_name[who].tail()
             if who != "scheduler":
                 tail += "\n--- scheduler ---\n" + by_name["scheduler"].tail(5)
-            return 1, (f"process {who} failed (exit {_code(by_name[who])}); the run was "
-                       f"stopped. Last lines of its output:\n{tail}")
+            return 1, (
+                f"process {who} failed (exit {_code(by_name[who])}); the run was "
+                f"stopped. Last lines of its output:\n{tail}"
+            )
         if codes["scheduler"] == 0 and codes["recorder"] == 0:
             return 0, ""
         if codes["scheduler"] == 0:
@@ -284,8 +373,9 @@ def _supervise(kids: list[Child], *, timeout_s: float) -> tuple[int, str]:
                 rec.wait(timeout=STOP_GRACE_S + 5)
             except subprocess.TimeoutExpired:
                 _stop_all(kids)
-                return 1, "recorder did not finish after the run ended:\n" + \
-                    by_name["recorder"].tail()
+                return 1, "recorder did not finish after the run ended:\n" + by_name[
+                    "recorder"
+                ].tail()
             continue
         if time.monotonic() > deadline:
             _stop_all(kids, first=("scheduler",))

@@ -44,16 +44,34 @@ def add_network_flags(p: argparse.ArgumentParser, *, node: bool = True) -> None:
     if node:
         p.add_argument("--scenario", required=True, help="scenario TOML file")
         p.add_argument("--run-id", required=True, help="run id: keys live under ncs/<run-id>/")
-        p.add_argument("--loops", help="comma-separated loop names this process hosts "
-                       "(default: all)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help=f"Zenoh endpoint to listen on (default {LOOPBACK_ANY_PORT}; repeatable)")
-    p.add_argument("--mode", choices=("peer", "client"), default="peer",
-                   help="Zenoh session mode (client: through a router given by --connect)")
-    p.add_argument("--zenoh-config", metavar="JSON5",
-                   help="a Zenoh configuration file merged under these flags (TLS, auth, ACL)")
+        p.add_argument(
+            "--loops", help="comma-separated loop names this process hosts (default: all)"
+        )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to listen on (default {LOOPBACK_ANY_PORT}; repeatable)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("peer", "client"),
+        default="peer",
+        help="Zenoh session mode (client: through a router given by --connect)",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        metavar="JSON5",
+        help="a Zenoh configuration file merged under these flags (TLS, auth, ACL)",
+    )
 
 
 def net_config(args: argparse.Namespace) -> NetConfig:

@@ -24,7 +24,7 @@ import zenoh
 from ncs.net import NetConfig, open_session
 from schemas import keys
 from schemas.errors import ProtocolError
-from schemas.messages import ChannelEvent, ChannelEventKind, NodeState, NodeStatus, encode, decode
+from schemas.messages import ChannelEvent, ChannelEventKind, NodeState, NodeStatus, decode, encode
 
 log = logging.getLogger(__name__)
 
@@ -37,8 +37,9 @@ class Stop(Exception):
 
 
 class Node:
-    def __init__(self, *, role: str, name: str, run_id: str, net: NetConfig,
-                 config_file: str | None = None) -> None:
+    def __init__(
+        self, *, role: str, name: str, run_id: str, net: NetConfig, config_file: str | None = None
+    ) -> None:
         self.role, self.name, self.run_id = role, name, run_id
         self.node = f"{role}/{name}" if name else role
         self.net, self.config_file = net, config_file
@@ -60,8 +61,11 @@ class Node:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
         if self.role != "recorder":
-            self._keep.append(self.session.declare_subscriber(
-                keys.node_status(self.run_id, "recorder"), self._on_recorder_status))
+            self._keep.append(
+                self.session.declare_subscriber(
+                    keys.node_status(self.run_id, "recorder"), self._on_recorder_status
+                )
+            )
         return self
 
     def _on_recorder_status(self, sample: Any) -> None:
@@ -82,8 +86,11 @@ class Node:
         a recorder waits for the recorder's final status before it closes.
         """
         if self._recorder_seen.is_set() and not self._recorder_done.wait(LINGER_TIMEOUT_S):
-            log.warning("%s: the recorder did not confirm the end of the run within %.0f s",
-                        self.node, LINGER_TIMEOUT_S)
+            log.warning(
+                "%s: the recorder did not confirm the end of the run within %.0f s",
+                self.node,
+                LINGER_TIMEOUT_S,
+            )
 
     def __exit__(self, *exc: object) -> None:
         if self.session is not None and self.role != "recorder":
@@ -115,23 +122,35 @@ class Node:
         if pub is None:
             # BLOCK, not the default DROP: a full queue must slow us down, never lose a message
             pub = self._pubs[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK)
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
         data = encode(msg)
         with self._lock:
             pub.put(data)
             self.published[key] += 1
 
     def status(self, state: NodeState, detail: str = "") -> None:
-        msg = NodeStatus(node=self.node, role=self.role, state=state, stamp_ns=time.time_ns(),
-                         published=dict(self.published), protocol_errors=self.protocol_errors,
-                         detail=detail, pid=os.getpid())
-        self.session.put(keys.node_status(self.run_id, self.node), encode(msg),
-                         congestion_control=zenoh.CongestionControl.BLOCK)
+        msg = NodeStatus(
+            node=self.node,
+            role=self.role,
+            state=state,
+            stamp_ns=time.time_ns(),
+            published=dict(self.published),
+            protocol_errors=self.protocol_errors,
+            detail=detail,
+            pid=os.getpid(),
+        )
+        self.session.put(
+            keys.node_status(self.run_id, self.node),
+            encode(msg),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+        )
 
     def token(self, node: str | None = None) -> None:
         """Declare this node (or one of its loops) alive: ``ncs/<run>/alive/<node>``."""
-        tok = self.session.liveliness().declare_token(keys.liveliness(self.run_id,
-                                                                      node or self.node))
+        tok = self.session.liveliness().declare_token(
+            keys.liveliness(self.run_id, node or self.node)
+        )
         self._keep.append(tok)
 
     # -- receiving
@@ -156,11 +175,11 @@ class Node:
         import zenoh
 
         def on_token(sample: Any) -> None:
-            self.inbox.put(("__alive__", (str(sample.key_expr),
-                                          sample.kind == zenoh.SampleKind.PUT)))
+            self.inbox.put(
+                ("__alive__", (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+            )
 
-        self._keep.append(self.session.liveliness().declare_subscriber(
-            key, on_token, history=True))
+        self._keep.append(self.session.liveliness().declare_subscriber(key, on_token, history=True))
 
     def next(self, timeout: float | None) -> tuple[str, Any] | None:
         """The next inbox item, None on timeout; raises Stop when asked to stop.
@@ -185,7 +204,13 @@ class Node:
     def protocol_error(self, key: str, detail: str) -> None:
         self.protocol_errors += 1
         log.error("%s: protocol error on %s: %s", self.node, key, detail)
-        ev = ChannelEvent(t=-1, stamp_ns=time.time_ns(), loop=-1,
-                          kind=ChannelEventKind.PROTOCOL_ERROR, delay_ticks=0, lateness_ns=0,
-                          detail=f"{self.node} rejected a message on {key}: {detail}"[:500])
+        ev = ChannelEvent(
+            t=-1,
+            stamp_ns=time.time_ns(),
+            loop=-1,
+            kind=ChannelEventKind.PROTOCOL_ERROR,
+            delay_ticks=0,
+            lateness_ns=0,
+            detail=f"{self.node} rejected a message on {key}: {detail}"[:500],
+        )
         self.publish(keys.channel_event(self.run_id), ev)

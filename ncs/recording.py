@@ -16,15 +16,22 @@ from schemas.messages import RunStart, RunStop
 from schemas.scenario import Scenario
 
 
-def run_metadata(scenario: Scenario, *, run_id: str, kind: str, mode: str, ticks: int,
-                 tick_period_ns: int = 0) -> dict[str, dict[str, str]]:
+def run_metadata(
+    scenario: Scenario, *, run_id: str, kind: str, mode: str, ticks: int, tick_period_ns: int = 0
+) -> dict[str, dict[str, str]]:
     from scheduler.node import versions
 
     return {
-        "run": {"run_id": run_id, "kind": kind, "mode": mode, "seed": str(scenario.run.seed),
-                "ticks": str(ticks), "tick_period_ns": str(tick_period_ns),
-                "scenario_path": scenario.path,
-                "loops": ",".join(lp.name for lp in scenario.loops)},
+        "run": {
+            "run_id": run_id,
+            "kind": kind,
+            "mode": mode,
+            "seed": str(scenario.run.seed),
+            "ticks": str(ticks),
+            "tick_period_ns": str(tick_period_ns),
+            "scenario_path": scenario.path,
+            "loops": ",".join(lp.name for lp in scenario.loops),
+        },
         "scenario": {"path": scenario.path, "toml": scenario.text},
         "versions": versions(),
     }
@@ -41,25 +48,43 @@ class _SimRecording:
 
     def close(self) -> None:
         if not self.writer.closed:
-            self.writer.write_message(keys.run_stop(self.run_id), RunStop(
-                stamp_ns=time.time_ns(), ticks_done=self.ticks, reason="completed",
-                detail="in-process simulation"), time.time_ns())
+            self.writer.write_message(
+                keys.run_stop(self.run_id),
+                RunStop(
+                    stamp_ns=time.time_ns(),
+                    ticks_done=self.ticks,
+                    reason="completed",
+                    detail="in-process simulation",
+                ),
+                time.time_ns(),
+            )
             self.writer.close()
 
 
-def simulation_writer(path: Path | str, scenario: Scenario, *, ticks: int,
-                      run_id: str = "sim"):
+def simulation_writer(path: Path | str, scenario: Scenario, *, ticks: int, run_id: str = "sim"):
     """``(recording, emit)`` for ``simulate(..., emit=emit, run_id=run_id)``: same layout as a
     bus run; ``recording.close()`` finalises the file."""
     from scheduler.node import versions
 
-    w = open_writer(path, run_metadata(scenario, run_id=run_id, kind="in-process",
-                                       mode="lockstep", ticks=ticks))
-    w.write_message(keys.run_start(run_id), RunStart(
-        run_id=run_id, scenario_path=scenario.path, scenario_toml=scenario.text,
-        seed=scenario.run.seed, mode="lockstep", ticks=ticks, tick_period_ns=0,
-        loops=tuple(lp.name for lp in scenario.loops), versions=versions(),
-        stamp_ns=time.time_ns()), time.time_ns())
+    w = open_writer(
+        path, run_metadata(scenario, run_id=run_id, kind="in-process", mode="lockstep", ticks=ticks)
+    )
+    w.write_message(
+        keys.run_start(run_id),
+        RunStart(
+            run_id=run_id,
+            scenario_path=scenario.path,
+            scenario_toml=scenario.text,
+            seed=scenario.run.seed,
+            mode="lockstep",
+            ticks=ticks,
+            tick_period_ns=0,
+            loops=tuple(lp.name for lp in scenario.loops),
+            versions=versions(),
+            stamp_ns=time.time_ns(),
+        ),
+        time.time_ns(),
+    )
 
     def emit(key: str, msg) -> None:
         w.write_message(key, msg, getattr(msg, "stamp_ns", 0) or time.time_ns())

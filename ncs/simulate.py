@@ -104,8 +104,9 @@ def simulate(
             r.underruns += state.source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD)
         if progress is not None:
             progress(t)
-    return SimResult(scenario=scenario, ticks=T, loops=results,
-                     wall_ns=time.perf_counter_ns() - start)
+    return SimResult(
+        scenario=scenario, ticks=T, loops=results, wall_ns=time.perf_counter_ns() - start
+    )
 
 
 def row_status(state: PlantState) -> str:
@@ -124,5 +125,11 @@ def csv_header(n: int, m: int) -> list[str]:
 def csv_rows(names: dict[int, str], states: Iterable[PlantState]) -> Iterable[list]:
     """One row per loop and tick, ``x`` the state at ``t`` and ``u`` the input applied at ``t``."""
     for s in states:
-        yield [names[s.loop], s.t, *(repr(float(v)) for v in s.x),
-               *(repr(float(v)) for v in s.u), repr(float(s.v)), row_status(s)]
+        yield [
+            names[s.loop],
+            s.t,
+            *(repr(float(v)) for v in s.x),
+            *(repr(float(v)) for v in s.u),
+            repr(float(s.v)),
+            row_status(s),
+        ]

@@ -44,8 +44,9 @@ class PlantLoop:
         return self.sim.x
 
     def measurement(self, t: int, stamp_ns: int) -> Measurement:
-        return Measurement(loop=self.loop.index, t=t, stamp_ns=stamp_ns,
-                           x=tuple(float(v) for v in self.sim.x))
+        return Measurement(
+            loop=self.loop.index, t=t, stamp_ns=stamp_ns, x=tuple(float(v) for v in self.sim.x)
+        )
 
     def apply(
         self, t: int, deliveries: Sequence[ControlSequence], stamp_ns: int
@@ -57,22 +58,42 @@ class PlantLoop:
             if self.buffer.offer(seq) is Offer.ACCEPTED:
                 fresh = True
             else:
-                events.append(self._event(t, stamp_ns, ChannelEventKind.STALE_SEQUENCE,
-                                          f"sequence sent at t={seq.t_sent} is older than the "
-                                          f"buffered one (t={self.buffer.seq.t_sent})"))
+                events.append(
+                    self._event(
+                        t,
+                        stamp_ns,
+                        ChannelEventKind.STALE_SEQUENCE,
+                        f"sequence sent at t={seq.t_sent} is older than the "
+                        f"buffered one (t={self.buffer.seq.t_sent})",
+                    )
+                )
         u, source = self.buffer.input_at(t)
         seq = self.buffer.seq
-        if source is InputSource.BUFFER and fresh and seq.t_sent == max(d.t_sent for d in deliveries):
+        if (
+            source is InputSource.BUFFER
+            and fresh
+            and seq.t_sent == max(d.t_sent for d in deliveries)
+        ):
             source = InputSource.NEW_SEQUENCE
         if source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD):
-            events.append(self._event(t, stamp_ns, ChannelEventKind.BUFFER_UNDERRUN,
-                                      f"no buffered input for t={t}, fallback {self.loop.underrun}"))
+            events.append(
+                self._event(
+                    t,
+                    stamp_ns,
+                    ChannelEventKind.BUFFER_UNDERRUN,
+                    f"no buffered input for t={t}, fallback {self.loop.underrun}",
+                )
+            )
         from_buffer = source in (InputSource.BUFFER, InputSource.NEW_SEQUENCE)
         x = self.sim.x
         state = PlantState(
-            loop=self.loop.index, t=t, stamp_ns=stamp_ns,
-            x=tuple(float(v) for v in x), u=tuple(float(v) for v in u),
-            v=float(self.V(x)), source=source,
+            loop=self.loop.index,
+            t=t,
+            stamp_ns=stamp_ns,
+            x=tuple(float(v) for v in x),
+            u=tuple(float(v) for v in u),
+            v=float(self.V(x)),
+            source=source,
             seq_t0=seq.t0 if from_buffer else -1,
             seq_status=seq.status if from_buffer else SolveStatus.UNSPECIFIED,
         )
@@ -80,5 +101,12 @@ class PlantLoop:
         return state, events
 
     def _event(self, t: int, stamp_ns: int, kind: ChannelEventKind, detail: str) -> ChannelEvent:
-        return ChannelEvent(t=t, stamp_ns=stamp_ns, loop=self.loop.index, kind=kind,
-                            delay_ticks=0, lateness_ns=0, detail=detail)
+        return ChannelEvent(
+            t=t,
+            stamp_ns=stamp_ns,
+            loop=self.loop.index,
+            kind=kind,
+            delay_ticks=0,
+            lateness_ns=0,
+            detail=detail,
+        )

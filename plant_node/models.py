@@ -18,8 +18,8 @@ import casadi as ca
 import numpy as np
 
 from plant_node.expr_casadi import compile_vector, to_casadi
-from schemas.expr import parse
 from schemas.errors import ConfigError
+from schemas.expr import parse
 from schemas.scenario import ModelSpec
 
 
@@ -46,8 +46,13 @@ def compile_model(spec: ModelSpec) -> CompiledModel:
         u = ca.SX.sym("u", spec.m)
         t = ca.SX.sym("t")
         A, B = ca.DM(spec.A), ca.DM(spec.B)
-        g = ca.Function(_cname(spec.name), [x, u, t], [ca.mtimes(A, x) + ca.mtimes(B, u)],
-                        ["x", "u", "t"], ["x_next"])
+        g = ca.Function(
+            _cname(spec.name),
+            [x, u, t],
+            [ca.mtimes(A, x) + ca.mtimes(B, u)],
+            ["x", "u", "t"],
+            ["x_next"],
+        )
     elif spec.kind == "expr":
         g = compile_vector(spec.f, x_dim=spec.n, u_dim=spec.m, name=_cname(spec.name))
     elif spec.kind == "python":
@@ -80,16 +85,21 @@ def _load_python(spec: ModelSpec) -> ca.Function:
     except Exception as exc:
         raise ConfigError(f"{where}: {spec.function}() raised {type(exc).__name__}: {exc}") from exc
     if not isinstance(g, ca.Function):
-        raise ConfigError(f"{where}: {spec.function}() must return a casadi.Function, "
-                          f"got {type(g).__name__}")
+        raise ConfigError(
+            f"{where}: {spec.function}() must return a casadi.Function, got {type(g).__name__}"
+        )
     if g.n_in() not in (2, 3) or g.n_out() != 1:
-        raise ConfigError(f"{where}: expected a function (x, u[, t]) -> x_next, got "
-                          f"{g.n_in()} inputs and {g.n_out()} outputs")
+        raise ConfigError(
+            f"{where}: expected a function (x, u[, t]) -> x_next, got "
+            f"{g.n_in()} inputs and {g.n_out()} outputs"
+        )
     shapes = [g.size_in(i) for i in range(g.n_in())]
     want = [(spec.n, 1), (spec.m, 1)] + ([(1, 1)] if g.n_in() == 3 else [])
     if shapes != want or g.size_out(0) != (spec.n, 1):
-        raise ConfigError(f"{where}: expected inputs {want} and output ({spec.n}, 1), got "
-                          f"inputs {shapes} and output {g.size_out(0)}")
+        raise ConfigError(
+            f"{where}: expected inputs {want} and output ({spec.n}, 1), got "
+            f"inputs {shapes} and output {g.size_out(0)}"
+        )
     if g.n_in() == 2:
         x, u, t = ca.MX.sym("x", spec.n), ca.MX.sym("u", spec.m), ca.MX.sym("t")
         g = ca.Function(_cname(spec.name), [x, u, t], [g(x, u)], ["x", "u", "t"], ["x_next"])

@@ -41,8 +41,9 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -
         while True:
             item = node.next(IDLE_TIMEOUT_S)
             if item is None:
-                raise NcsError(f"{node.node}: no message from the scheduler for "
-                               f"{IDLE_TIMEOUT_S:.0f} s")
+                raise NcsError(
+                    f"{node.node}: no message from the scheduler for {IDLE_TIMEOUT_S:.0f} s"
+                )
             _, msg = item
             if isinstance(msg, Tick):
                 for i in msg.granted:
@@ -83,10 +84,18 @@ def run_node(args: argparse.Namespace, *, role: str, serve_fn) -> int:
     try:
         scenario = sc.load(args.scenario)
         loops = parse_loops(args.loops, [lp.name for lp in scenario.loops])
-        name = loops[0] if len(loops) == 1 else "group-" + "-".join(
-            str(scenario.loop(n).index) for n in loops)[:60]
-        with Node(role=role, name=name, run_id=keys.check_run_id(args.run_id),
-                  net=net_config(args), config_file=args.zenoh_config) as node:
+        name = (
+            loops[0]
+            if len(loops) == 1
+            else "group-" + "-".join(str(scenario.loop(n).index) for n in loops)[:60]
+        )
+        with Node(
+            role=role,
+            name=name,
+            run_id=keys.check_run_id(args.run_id),
+            net=net_config(args),
+            config_file=args.zenoh_config,
+        ) as node:
             try:
                 return serve_fn(scenario=scenario, run_id=args.run_id, loops=loops, node=node)
             except Exception as exc:

@@ -181,7 +181,9 @@ def load(path: str | Path) -> Scenario:
     try:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError(f"cannot read scenario file: {exc.strerror or exc}", source=str(p)) from exc
+        raise ConfigError(
+            f"cannot read scenario file: {exc.strerror or exc}", source=str(p)
+        ) from exc
     return loads(text, source=str(p))
 
 
@@ -214,13 +216,33 @@ def round_robin_slots(n_loops: int, *, capacity: int = 1, period: int | None = N
 _TOP_KEYS = {"run", "channel", "models", "loops"}
 _RUN_KEYS = {"ticks", "seed", "mode", "tick_period_s"}
 _CHANNEL_KEYS = {
-    "schedule", "period", "capacity", "slots",
-    "drop_probability", "delay_probability", "delay_ticks",
+    "schedule",
+    "period",
+    "capacity",
+    "slots",
+    "drop_probability",
+    "delay_probability",
+    "delay_ticks",
 }
 _MODEL_KEYS = {"kind", "A", "B", "f", "m", "n", "function", "disturbance", "noise_std"}
 _LOOP_KEYS = {
-    "name", "model", "plant", "x0", "P", "V", "c", "algorithm", "M", "N",
-    "u_min", "u_max", "x_min", "x_max", "infeasible", "soft_penalty", "underrun",
+    "name",
+    "model",
+    "plant",
+    "x0",
+    "P",
+    "V",
+    "c",
+    "algorithm",
+    "M",
+    "N",
+    "u_min",
+    "u_max",
+    "x_min",
+    "x_max",
+    "infeasible",
+    "soft_penalty",
+    "underrun",
 }
 
 
@@ -361,8 +383,13 @@ class _Validator:
             return None
         self.check_schedule(channel, loops)
         return Scenario(
-            path=self.source, text=text, run=run, channel=channel, loops=tuple(loops),
-            models=models, warnings=tuple(self.warnings),
+            path=self.source,
+            text=text,
+            run=run,
+            channel=channel,
+            loops=tuple(loops),
+            models=models,
+            warnings=tuple(self.warnings),
         )
 
     def run(self, raw: Any) -> RunSpec | None:
@@ -403,7 +430,9 @@ class _Validator:
         if t is None:
             return None
         self.unknown(t, _MODEL_KEYS, f"{where}.")
-        kind = self.choice(t.get("kind"), f"{where}.kind", ("linear", "reference", "expr", "python"))
+        kind = self.choice(
+            t.get("kind"), f"{where}.kind", ("linear", "reference", "expr", "python")
+        )
         spec: ModelSpec | None = None
         if kind == "reference":
             spec = replace(_builtin_models()["reference"], name=name)
@@ -549,11 +578,17 @@ class _Validator:
         for lo, hi, key in ((u_min, u_max, "u"), (x_min, x_max, "x")):
             if lo and hi and len(lo) == len(hi) and any(a > b for a, b in zip(lo, hi, strict=True)):
                 self.bad(f"{where}.{key}_min", f"must be <= {key}_max entry by entry")
-        if n is not None and x0 and x_min and x_max and not all(
-            a <= x <= b for a, x, b in zip(x_min, x0, x_max, strict=True)
+        if (
+            n is not None
+            and x0
+            and x_min
+            and x_max
+            and not all(a <= x <= b for a, x, b in zip(x_min, x0, x_max, strict=True))
         ):
             self.bad(f"{where}.x0", "initial state is outside the state box x_min..x_max")
-        infeasible = self.choice(t.get("infeasible", "tail"), f"{where}.infeasible", ("tail", "soft"))
+        infeasible = self.choice(
+            t.get("infeasible", "tail"), f"{where}.infeasible", ("tail", "soft")
+        )
         soft = self.number(t.get("soft_penalty", 1e4), f"{where}.soft_penalty")
         if soft is not None and not soft > 0:
             self.bad(f"{where}.soft_penalty", f"expected a positive number, got {soft}")
@@ -561,9 +596,24 @@ class _Validator:
         if len(self.problems) > before:
             return None
         return LoopSpec(
-            index=i, name=name, model=model, plant=plant, x0=x0, P=P, V=V, c=c, algorithm=alg,
-            M=M, N=N, u_min=u_min, u_max=u_max, x_min=x_min, x_max=x_max,
-            infeasible=infeasible, soft_penalty=soft, underrun=underrun,
+            index=i,
+            name=name,
+            model=model,
+            plant=plant,
+            x0=x0,
+            P=P,
+            V=V,
+            c=c,
+            algorithm=alg,
+            M=M,
+            N=N,
+            u_min=u_min,
+            u_max=u_max,
+            x_min=x_min,
+            x_max=x_max,
+            infeasible=infeasible,
+            soft_penalty=soft,
+            underrun=underrun,
         )
 
     def check_spd(self, P: Matrix, key: str) -> None:
@@ -583,13 +633,18 @@ class _Validator:
         L = len(loops) if loops else None
         schedule = self.choice(
             t.get("schedule", "table" if "slots" in t else "round-robin"),
-            "channel.schedule", ("round-robin", "all", "table"),
+            "channel.schedule",
+            ("round-robin", "all", "table"),
         )
-        cap = self.integer(t.get("capacity", L if schedule == "all" else 1), "channel.capacity", lo=1)
+        cap = self.integer(
+            t.get("capacity", L if schedule == "all" else 1), "channel.capacity", lo=1
+        )
         period = t.get("period")
         if period is not None:
             period = self.integer(period, "channel.period", lo=1)
-        drop = self.prob(t.get("drop_probability", 0.0), "channel.drop_probability", upper_open=True)
+        drop = self.prob(
+            t.get("drop_probability", 0.0), "channel.drop_probability", upper_open=True
+        )
         delay_ticks = self.integer(t.get("delay_ticks", 0), "channel.delay_ticks", lo=0)
         dp_default = 1.0 if delay_ticks else 0.0
         delay_p = self.prob(t.get("delay_probability", dp_default), "channel.delay_probability")
@@ -607,7 +662,9 @@ class _Validator:
             slots = self.slot_table(t["slots"], loops, cap)
         else:
             if "slots" in t:
-                self.bad("channel.slots", f"slots only go with schedule = 'table', not {schedule!r}")
+                self.bad(
+                    "channel.slots", f"slots only go with schedule = 'table', not {schedule!r}"
+                )
             if schedule == "all":
                 if cap < L:
                     self.bad("channel.capacity", f"schedule 'all' needs capacity >= {L} loops")
@@ -625,8 +682,12 @@ class _Validator:
         if slots is None:
             return None
         return ChannelSpec(
-            schedule=schedule, slots=slots, capacity=cap, drop_probability=drop,
-            delay_probability=delay_p, delay_ticks=delay_ticks,
+            schedule=schedule,
+            slots=slots,
+            capacity=cap,
+            drop_probability=drop,
+            delay_probability=delay_p,
+            delay_ticks=delay_ticks,
         )
 
     def slot_table(self, raw: Any, loops: list[LoopSpec], cap: int) -> tuple | None:
@@ -661,7 +722,10 @@ class _Validator:
                     f"{self.source}: loop {lp.name!r} is never granted by the channel schedule"
                 )
                 continue
-            gaps = [(b - a) for a, b in zip(ticks, ticks[1:] + [ticks[0] + channel.period])]
+            gaps = [
+                (b - a)
+                for a, b in zip(ticks, ticks[1:] + [ticks[0] + channel.period], strict=False)
+            ]
             horizon = lp.N if lp.algorithm == 3 else lp.M
             if max(gaps) > horizon:
                 self.warnings.append(

@@ -47,7 +47,7 @@ def least_squares(xi, H):
     Gam = np.zeros((3 * H, H))
     for i in range(1, H + 1):
         for j in range(i):
-            Gam[3 * (i - 1):3 * i, j] = (np.linalg.matrix_power(A, i - 1 - j) @ B).ravel()
+            Gam[3 * (i - 1) : 3 * i, j] = (np.linalg.matrix_power(A, i - 1 - j) @ B).ravel()
     W = np.kron(np.diag([1.0] * (H - 1) + [TERMINAL_WEIGHT]), P)
     return -np.linalg.solve(Gam.T @ W @ Gam, Gam.T @ W @ Phi @ xi)
 

@@ -38,8 +38,12 @@ def one(text: str) -> str:
 def test_shipped_scenarios_load(paper_path, rr_path):
     paper = sc.load(paper_path)
     assert [lp.name for lp in paper.loops] == [
-        "alg1-nominal", "alg1-perturbed", "alg2-nominal",
-        "alg2-perturbed", "alg3-nominal", "alg3-perturbed",
+        "alg1-nominal",
+        "alg1-perturbed",
+        "alg2-nominal",
+        "alg2-perturbed",
+        "alg3-nominal",
+        "alg3-perturbed",
     ]
     assert all(paper.channel.granted(t) == tuple(range(6)) for t in range(12))
     assert paper.loops[1].plant.disturbance == ("0.1*sin(t/4)", "0", "0")
@@ -107,8 +111,10 @@ def test_unknown_model():
 
 
 def test_bad_expression_names_key_and_column():
-    text = '[models.bad]\nkind = "expr"\nf = ["x0 + x1", "x1 + x2", "1.5*x2 + u0["]\n' + \
-        GOOD_LOOP.replace('model = "reference"', 'model = "bad"')
+    text = (
+        '[models.bad]\nkind = "expr"\nf = ["x0 + x1", "x1 + x2", "1.5*x2 + u0["]\n'
+        + GOOD_LOOP.replace('model = "reference"', 'model = "bad"')
+    )
     msg = one(text)
     assert msg.startswith("models.bad.f[2]:") and "column" in msg
 
@@ -126,8 +132,9 @@ def test_both_P_and_V():
 def test_channel_table_unknown_loop_and_capacity():
     ps = problems('[channel]\nschedule = "table"\nslots = [["a", "zz"]]\n' + GOOD_LOOP)
     assert any("channel.slots[0]: unknown loop 'zz'" in p for p in ps)
-    ps = problems('[channel]\nslots = [["a"], ["a", "b"]]\n' + GOOD_LOOP +
-                  GOOD_LOOP.replace('"a"', '"b"'))
+    ps = problems(
+        '[channel]\nslots = [["a"], ["a", "b"]]\n' + GOOD_LOOP + GOOD_LOOP.replace('"a"', '"b"')
+    )
     assert any("exceed the channel capacity 1" in p for p in ps)
 
 
@@ -159,8 +166,12 @@ def test_cli_exit_code_2_and_nothing_runs(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text(GOOD_LOOP.replace("c = 0.9", "c = 1.2") + "Q = 1\n")
     out = tmp_path / "out.csv"
-    r = subprocess.run([sys.executable, "-m", "ncs.cli", "simulate", str(bad), "--csv", str(out)],
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "ncs.cli", "simulate", str(bad), "--csv", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 2
     assert "bad.toml" in r.stderr and "c: decay rate" in r.stderr and "Q: unknown key" in r.stderr
     assert not out.exists()
