@@ -176,6 +176,8 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
             causes["reply late"] += 1
         elif "did not report" in ev.detail:
             causes["plant state after the tick"] += 1
+        elif "never arrived" in ev.detail:
+            causes["reply never arrived"] += 1
         else:
             causes["other"] += 1
         if ev.lateness_ns:
