@@ -111,10 +111,10 @@ def worker_ping(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------- round trips
 
 
-def _worker_argv(role: str, mode: str, connect: list[str], listen: list[str],
-                 n: int = 0) -> list[str]:
-    argv = [sys.executable, "-m", "bench.router", "--worker", role, "--mode", mode,
-            "--n", str(n)]
+def _worker_argv(
+    role: str, mode: str, connect: list[str], listen: list[str], n: int = 0
+) -> list[str]:
+    argv = [sys.executable, "-m", "bench.router", "--worker", role, "--mode", mode, "--n", str(n)]
     for e in connect:
         argv += ["--connect", e]
     for e in listen:
@@ -123,29 +123,42 @@ def _worker_argv(role: str, mode: str, connect: list[str], listen: list[str],
 
 
 def _env() -> dict[str, str]:
-    return dict(os.environ, PYTHONUNBUFFERED="1",
-                PYTHONPATH=os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH"))
-                                           if p))
+    return dict(
+        os.environ,
+        PYTHONUNBUFFERED="1",
+        PYTHONPATH=os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),
+    )
 
 
 def round_trip(*, pong_argv: list[str], ping_argv: list[str], timeout_s: float = 120) -> dict:
-    pong = subprocess.Popen(pong_argv, cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
-                            env=_env(), start_new_session=True)
+    pong = subprocess.Popen(
+        pong_argv,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        env=_env(),
+        start_new_session=True,
+    )
     try:
         line = pong.stdout.readline()
         if "pong ready" not in line:
             raise RuntimeError(f"pong did not start: {line}{pong.stdout.read()[-1000:]}")
-        r = subprocess.run(ping_argv, cwd=ROOT, capture_output=True, text=True, env=_env(),
-                           timeout=timeout_s)
+        r = subprocess.run(
+            ping_argv, cwd=ROOT, capture_output=True, text=True, env=_env(), timeout=timeout_s
+        )
         last = (r.stdout.strip().splitlines() or ["{}"])[-1]
         out = json.loads(last)
         if "error" in out or r.returncode != 0:
             raise RuntimeError(f"ping failed: {out.get('error')} {r.stderr[-1000:]}")
         a = np.asarray(out["rtt_ns"], dtype=float) / 1e3
-        return {"n": int(a.size), "p50_us": round(float(np.median(a)), 1),
-                "p95_us": round(float(np.percentile(a, 95)), 1),
-                "p99_us": round(float(np.percentile(a, 99)), 1)}
+        return {
+            "n": int(a.size),
+            "p50_us": round(float(np.median(a)), 1),
+            "p95_us": round(float(np.percentile(a, 95)), 1),
+            "p99_us": round(float(np.percentile(a, 99)), 1),
+        }
     finally:
         pong.terminate()
         with contextlib.suppress(subprocess.TimeoutExpired):
@@ -164,20 +177,31 @@ def loopback_round_trips(n: int, repeats: int) -> dict:
     for _ in range(repeats):
         port = free_port()
         pong_ep = f"tcp/127.0.0.1:{port}"
-        res["peer"].append(round_trip(
-            pong_argv=_worker_argv("pong", "peer", [], [pong_ep]),
-            ping_argv=_worker_argv("ping", "peer", [pong_ep], ["tcp/127.0.0.1:0"], n)))
+        res["peer"].append(
+            round_trip(
+                pong_argv=_worker_argv("pong", "peer", [], [pong_ep]),
+                ping_argv=_worker_argv("ping", "peer", [pong_ep], ["tcp/127.0.0.1:0"], n),
+            )
+        )
         with RouterProcess([f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT) as r:
-            res["router"].append(round_trip(
-                pong_argv=_worker_argv("pong", "client", [r.endpoint], []),
-                ping_argv=_worker_argv("ping", "client", [r.endpoint], [], n)))
+            res["router"].append(
+                round_trip(
+                    pong_argv=_worker_argv("pong", "client", [r.endpoint], []),
+                    ping_argv=_worker_argv("ping", "client", [r.endpoint], [], n),
+                )
+            )
     return _summarise(res)
 
 
 def _summarise(res: dict[str, list[dict]]) -> dict:
-    out = {k: {"p50_us": round(float(np.median([r["p50_us"] for r in v])), 1),
-               "p95_us": round(float(np.median([r["p95_us"] for r in v])), 1),
-               "runs": v} for k, v in res.items()}
+    out = {
+        k: {
+            "p50_us": round(float(np.median([r["p50_us"] for r in v])), 1),
+            "p95_us": round(float(np.median([r["p95_us"] for r in v])), 1),
+            "runs": v,
+        }
+        for k, v in res.items()
+    }
     out["ratio_p50"] = round(out["router"]["p50_us"] / out["peer"]["p50_us"], 2)
     out["ratio_p95"] = round(out["router"]["p95_us"] / out["peer"]["p95_us"], 2)
     return out
@@ -224,8 +248,20 @@ def three_hosts():
         _ip("link", "set", "br0", "up", ns=ns["router"])
         addr = {"router": "10.77.0.1"}
         for k, host in enumerate(("ping", "pong")):
-            _ip("link", "add", "eth0", "netns", ns[host], "type", "veth", "peer", "name",
-                f"vh{k}", "netns", ns["router"])
+            _ip(
+                "link",
+                "add",
+                "eth0",
+                "netns",
+                ns[host],
+                "type",
+                "veth",
+                "peer",
+                "name",
+                f"vh{k}",
+                "netns",
+                ns["router"],
+            )
             _ip("link", "set", f"vh{k}", "master", "br0", ns=ns["router"])
             _ip("link", "set", f"vh{k}", "up", ns=ns["router"])
             addr[host] = f"10.77.0.{11 + k}"
@@ -242,22 +278,31 @@ def netns_round_trips(n: int, repeats: int) -> dict:
 
     res: dict[str, list[dict]] = {"peer": [], "router": []}
     with three_hosts() as (ns, addr):
+
         def inside(host: str, argv: list[str]) -> list[str]:
             return ["ip", "netns", "exec", ns[host], *argv]
 
         pong_ep = f"tcp/{addr['pong']}:7447"
         router_ep = f"tcp/{addr['router']}:7447"
         for _ in range(repeats):
-            res["peer"].append(round_trip(
-                pong_argv=inside("pong", _worker_argv("pong", "peer", [], [pong_ep])),
-                ping_argv=inside("ping", _worker_argv("ping", "peer", [pong_ep],
-                                                      [f"tcp/{addr['ping']}:0"], n))))
-            with RouterProcess([router_ep], prefix=["ip", "netns", "exec", ns["router"]],
-                               cwd=ROOT):
-                res["router"].append(round_trip(
-                    pong_argv=inside("pong", _worker_argv("pong", "client", [router_ep], [])),
-                    ping_argv=inside("ping", _worker_argv("ping", "client", [router_ep], [],
-                                                          n))))
+            res["peer"].append(
+                round_trip(
+                    pong_argv=inside("pong", _worker_argv("pong", "peer", [], [pong_ep])),
+                    ping_argv=inside(
+                        "ping",
+                        _worker_argv("ping", "peer", [pong_ep], [f"tcp/{addr['ping']}:0"], n),
+                    ),
+                )
+            )
+            with RouterProcess([router_ep], prefix=["ip", "netns", "exec", ns["router"]], cwd=ROOT):
+                res["router"].append(
+                    round_trip(
+                        pong_argv=inside("pong", _worker_argv("pong", "client", [router_ep], [])),
+                        ping_argv=inside(
+                            "ping", _worker_argv("ping", "client", [router_ep], [], n)
+                        ),
+                    )
+                )
     return _summarise(res)
 
 
@@ -270,8 +315,7 @@ def _tick_intervals_us(path: Path, run_id: str) -> list[float]:
     from schemas.messages import Tick, decode
 
     stamps = {}
-    for _tp, _s, _ns, data in open_recording(path).iter([keys.tick(run_id)],
-                                                          log_time_order=False):
+    for _tp, _s, _ns, data in open_recording(path).iter([keys.tick(run_id)], log_time_order=False):
         tk = decode(Tick, data)
         stamps[tk.t] = tk.stamp_ns
     ts = [stamps[t] for t in sorted(stamps)]
@@ -295,12 +339,25 @@ def per_tick(ticks: int, repeats: int) -> dict:
                     run_id = f"bench-{conf}-{i}-{attempt}"
                     out = Path(tmp) / f"{run_id}.mcap"
                     if conf == "peer":
-                        rep = launch(scenario, out=out, ticks=ticks, mode="lockstep",
-                                     run_id=run_id, timeout_s=120)
+                        rep = launch(
+                            scenario,
+                            out=out,
+                            ticks=ticks,
+                            mode="lockstep",
+                            run_id=run_id,
+                            timeout_s=120,
+                        )
                     else:
                         with RouterProcess([f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT) as r:
-                            rep = launch(scenario, out=out, ticks=ticks, mode="lockstep",
-                                         run_id=run_id, connect=r.endpoint, timeout_s=120)
+                            rep = launch(
+                                scenario,
+                                out=out,
+                                ticks=ticks,
+                                mode="lockstep",
+                                run_id=run_id,
+                                connect=r.endpoint,
+                                timeout_s=120,
+                            )
                     if rep.returncode == 0:
                         break
                     failures[conf].append(rep.message.splitlines()[-1][:300])
@@ -311,10 +368,13 @@ def per_tick(ticks: int, repeats: int) -> dict:
     out = {}
     for conf, v in res.items():
         a = np.asarray(v)
-        out[conf] = {"ticks": int(a.size), "p50_us": round(float(np.median(a)), 1),
-                     "p95_us": round(float(np.percentile(a, 95)), 1),
-                     "wall_s": [round(w, 2) for w in walls[conf]],
-                     "failed_runs": failures[conf]}
+        out[conf] = {
+            "ticks": int(a.size),
+            "p50_us": round(float(np.median(a)), 1),
+            "p95_us": round(float(np.percentile(a, 95)), 1),
+            "wall_s": [round(w, 2) for w in walls[conf]],
+            "failed_runs": failures[conf],
+        }
     out["ratio_p50"] = round(out["router"]["p50_us"] / out["peer"]["p50_us"], 2)
     out["ratio_p95"] = round(out["router"]["p95_us"] / out["peer"]["p95_us"], 2)
     return out
@@ -344,26 +404,34 @@ def run(args: argparse.Namespace) -> dict:
 
 
 def report(res: dict) -> str:
-    lines = [f"router vs peer (ratios router/peer); load average {res['loadavg_1min_before']}"
-             f" -> {res['loadavg_1min_after']} on {res['cpus']} CPUs"]
-    names = {"per_tick_lockstep": "lockstep tick, loopback", "round_trip_loopback":
-             "round trip 64 B, loopback", "round_trip_netns": "round trip 64 B, namespaces"}
-    lines.append(f"{'':<28} {'peer p50':>10} {'router p50':>11} {'ratio':>6} "
-                 f"{'peer p95':>10} {'router p95':>11} {'ratio':>6}")
+    lines = [
+        f"router vs peer (ratios router/peer); load average {res['loadavg_1min_before']}"
+        f" -> {res['loadavg_1min_after']} on {res['cpus']} CPUs"
+    ]
+    names = {
+        "per_tick_lockstep": "lockstep tick, loopback",
+        "round_trip_loopback": "round trip 64 B, loopback",
+        "round_trip_netns": "round trip 64 B, namespaces",
+    }
+    lines.append(
+        f"{'':<28} {'peer p50':>10} {'router p50':>11} {'ratio':>6} "
+        f"{'peer p95':>10} {'router p95':>11} {'ratio':>6}"
+    )
     for key, label in names.items():
         r = res.get(key, {})
         if "skipped" in r:
             lines.append(f"{label:<28} skipped: {r['skipped']}")
             continue
-        lines.append(f"{label:<28} {r['peer']['p50_us']:>8.1f}us {r['router']['p50_us']:>9.1f}us "
-                     f"{r['ratio_p50']:>6.2f} {r['peer']['p95_us']:>8.1f}us "
-                     f"{r['router']['p95_us']:>9.1f}us {r['ratio_p95']:>6.2f}")
+        lines.append(
+            f"{label:<28} {r['peer']['p50_us']:>8.1f}us {r['router']['p50_us']:>9.1f}us "
+            f"{r['ratio_p50']:>6.2f} {r['peer']['p95_us']:>8.1f}us "
+            f"{r['router']['p95_us']:>9.1f}us {r['ratio_p95']:>6.2f}"
+        )
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m bench.router",
-                                description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m bench.router", description=__doc__.splitlines()[0])
     add_arguments(p)
     p.add_argument("--json", type=Path, help="also write the result here")
     # internal: the ping and pong processes

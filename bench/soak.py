@@ -44,10 +44,20 @@ DEFAULT_SCENARIO = ROOT / "scenarios" / "round-robin.toml"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", type=Path, default=DEFAULT_SCENARIO)
     p.add_argument("--ticks", type=int, default=20_000, help="ticks (default 20000)")
-    p.add_argument("--tick-period", type=float, default=0.001, metavar="S",
-                   help="real-time tick period (default 0.001 s = 1 kHz)")
-    p.add_argument("--sample-period", type=float, default=1.0, metavar="S",
-                   help="RSS sampling period (default 1 s)")
+    p.add_argument(
+        "--tick-period",
+        type=float,
+        default=0.001,
+        metavar="S",
+        help="real-time tick period (default 0.001 s = 1 kHz)",
+    )
+    p.add_argument(
+        "--sample-period",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="RSS sampling period (default 1 s)",
+    )
     p.add_argument("--out", type=Path, help="keep the recording here (default: a temp dir)")
 
 
@@ -122,10 +132,13 @@ def _pct(values) -> dict[str, float]:
     a = np.asarray(list(values), dtype=float)
     if a.size == 0:
         return {"n": 0}
-    return {"n": int(a.size), "p50_us": round(float(np.percentile(a, 50)) / 1e3, 1),
-            "p95_us": round(float(np.percentile(a, 95)) / 1e3, 1),
-            "p99_us": round(float(np.percentile(a, 99)) / 1e3, 1),
-            "max_us": round(float(a.max()) / 1e3, 1)}
+    return {
+        "n": int(a.size),
+        "p50_us": round(float(np.percentile(a, 50)) / 1e3, 1),
+        "p95_us": round(float(np.percentile(a, 95)) / 1e3, 1),
+        "p99_us": round(float(np.percentile(a, 99)) / 1e3, 1),
+        "max_us": round(float(a.max()) / 1e3, 1),
+    }
 
 
 def analyse(path: Path, run_id: str, period_ns: int) -> dict:
@@ -231,9 +244,11 @@ def run(args: argparse.Namespace) -> dict:
         else:
             return
         with session:
-            subs = [session.declare_subscriber(keys.every_node(run_id), obs.on_status),
-                    session.declare_subscriber(keys.tick(run_id), obs.on_tick),
-                    session.declare_subscriber(keys.run_stop(run_id), obs.on_stop)]
+            subs = [
+                session.declare_subscriber(keys.every_node(run_id), obs.on_status),
+                session.declare_subscriber(keys.tick(run_id), obs.on_tick),
+                session.declare_subscriber(keys.run_stop(run_id), obs.on_stop),
+            ]
             obs.sampler(done)
             for s in subs:
                 s.undeclare()
@@ -243,61 +258,98 @@ def run(args: argparse.Namespace) -> dict:
     load_before = _loadavg()
     t_start = time.monotonic()
     try:
-        rep = launch(scenario, out=out, ticks=args.ticks, mode="realtime",
-                     tick_period=args.tick_period, run_id=run_id, port=port,
-                     timeout_s=args.ticks * args.tick_period * 3 + 120)
+        rep = launch(
+            scenario,
+            out=out,
+            ticks=args.ticks,
+            mode="realtime",
+            tick_period=args.tick_period,
+            run_id=run_id,
+            port=port,
+            timeout_s=args.ticks * args.tick_period * 3 + 120,
+        )
     finally:
         done.set()
         t.join(10)
     wall = time.monotonic() - t_start
     period_ns = int(round(args.tick_period * 1e9))
     result = {
-        "scenario": str(args.scenario.relative_to(ROOT) if args.scenario.is_absolute()
-                        and args.scenario.is_relative_to(ROOT) else args.scenario),
-        "run_id": run_id, "ticks": args.ticks, "tick_period_s": args.tick_period,
+        "scenario": str(
+            args.scenario.relative_to(ROOT)
+            if args.scenario.is_absolute() and args.scenario.is_relative_to(ROOT)
+            else args.scenario
+        ),
+        "run_id": run_id,
+        "ticks": args.ticks,
+        "tick_period_s": args.tick_period,
         "loops": len(scenario.loops),
-        "returncode": rep.returncode, "message": rep.message[:2000],
-        "wall_s": round(wall, 2), "startup_s": round(rep.startup_s, 2),
+        "returncode": rep.returncode,
+        "message": rep.message[:2000],
+        "wall_s": round(wall, 2),
+        "startup_s": round(rep.startup_s, 2),
         "run_s": round(rep.wall_s, 2),
         # the machine is shared: what else ran shows here (1-minute load average)
-        "loadavg_1min_before": load_before, "loadavg_1min_after": _loadavg(),
+        "loadavg_1min_before": load_before,
+        "loadavg_1min_after": _loadavg(),
         "cpus": os.cpu_count(),
     }
     if out.exists():
         result.update(analyse(out, run_id, period_ns))
     result["rss_kib"] = {
-        node: {"start": obs.first[node].get("VmRSS"), "end": obs.last[node].get("VmRSS"),
-               "peak": obs.last[node].get("VmHWM"), "pid": obs.pids.get(node)}
-        for node in sorted(obs.first)}
+        node: {
+            "start": obs.first[node].get("VmRSS"),
+            "end": obs.last[node].get("VmRSS"),
+            "peak": obs.last[node].get("VmHWM"),
+            "pid": obs.pids.get(node),
+        }
+        for node in sorted(obs.first)
+    }
     if tmp is not None:
         tmp.cleanup()
     return result
 
 
 def report(res: dict) -> str:
-    lines = [f"soak: {res['ticks']} ticks at {1 / res['tick_period_s']:.0f} Hz, {res['loops']} "
-             f"loops: exit {res['returncode']}, run {res['run_s']} s (start-up "
-             f"{res['startup_s']} s)"]
-    lines.append(f"  load average (1 min) before/after: {res['loadavg_1min_before']} / "
-                 f"{res['loadavg_1min_after']} on {res['cpus']} CPUs")
+    lines = [
+        f"soak: {res['ticks']} ticks at {1 / res['tick_period_s']:.0f} Hz, {res['loops']} "
+        f"loops: exit {res['returncode']}, run {res['run_s']} s (start-up "
+        f"{res['startup_s']} s)"
+    ]
+    lines.append(
+        f"  load average (1 min) before/after: {res['loadavg_1min_before']} / "
+        f"{res['loadavg_1min_after']} on {res['cpus']} CPUs"
+    )
     if res.get("message"):
         lines.append("  " + res["message"].splitlines()[0])
     if "deadline_misses" in res:
-        lines.append(f"deadline misses: {res['deadline_misses']} "
-                     f"({res['deadline_misses'] / max(1, res['ticks']):.2%} of ticks) "
-                     f"by cause {res['misses_by_cause']} by loop {res['misses_by_loop']}")
-        for name in ("tick_lateness", "late_reply_lateness", "measurement_after_tick",
-                     "reply_after_tick", "state_after_tick", "recorder_lag"):
+        lines.append(
+            f"deadline misses: {res['deadline_misses']} "
+            f"({res['deadline_misses'] / max(1, res['ticks']):.2%} of ticks) "
+            f"by cause {res['misses_by_cause']} by loop {res['misses_by_loop']}"
+        )
+        for name in (
+            "tick_lateness",
+            "late_reply_lateness",
+            "measurement_after_tick",
+            "reply_after_tick",
+            "state_after_tick",
+            "recorder_lag",
+        ):
             p = res[name]
             if p.get("n"):
-                lines.append(f"  {name:<22} n={p['n']:<6} p50 {p['p50_us']:>10.1f} us  "
-                             f"p95 {p['p95_us']:>10.1f} us  p99 {p['p99_us']:>10.1f} us  "
-                             f"max {p['max_us']:>10.1f} us")
-        lines.append(f"  ticks recorded {res['ticks_recorded']}; states after the tick's end: "
-                     f"{res['states_after_tick_end']}; messages recorded {res['messages']}"
-                     f"{' (recording truncated)' if res['recording_truncated'] else ''}")
+                lines.append(
+                    f"  {name:<22} n={p['n']:<6} p50 {p['p50_us']:>10.1f} us  "
+                    f"p95 {p['p95_us']:>10.1f} us  p99 {p['p99_us']:>10.1f} us  "
+                    f"max {p['max_us']:>10.1f} us"
+                )
+        lines.append(
+            f"  ticks recorded {res['ticks_recorded']}; states after the tick's end: "
+            f"{res['states_after_tick_end']}; messages recorded {res['messages']}"
+            f"{' (recording truncated)' if res['recording_truncated'] else ''}"
+        )
     lines.append(f"{'process':<20} {'RSS start MiB':>14} {'RSS end MiB':>12} {'peak MiB':>9}")
     for node, r in res["rss_kib"].items():
+
         def mib(v):
             return f"{v / 1024:.1f}" if v else "-"
 

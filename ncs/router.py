@@ -37,18 +37,34 @@ DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 
 def add_router_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help=f"endpoint to listen on (default {DEFAULT_LISTEN}, or the "
-                   "configuration file's listen/endpoints; repeatable)")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="another router to connect to (a mesh of routers; repeatable)")
-    p.add_argument("--zenoh-config", metavar="JSON5",
-                   help="a Zenoh configuration file (auth, ACL, TLS) merged under these flags")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on (default {DEFAULT_LISTEN}, or the "
+        "configuration file's listen/endpoints; repeatable)",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="another router to connect to (a mesh of routers; repeatable)",
+    )
+    p.add_argument(
+        "--zenoh-config",
+        metavar="JSON5",
+        help="a Zenoh configuration file (auth, ACL, TLS) merged under these flags",
+    )
 
 
 def register(sub) -> None:
-    p = sub.add_parser("router", help="run a Zenoh router (client-mode runs, several hosts)",
-                       description=__doc__.splitlines()[0])
+    p = sub.add_parser(
+        "router",
+        help="run a Zenoh router (client-mode runs, several hosts)",
+        description=__doc__.splitlines()[0],
+    )
     add_router_flags(p)
     p.set_defaults(func=cmd_router)
 
@@ -60,8 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def router_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (),
-                  config_file: str | None = None):
+def router_config(
+    *, listen: Sequence[str] = (), connect: Sequence[str] = (), config_file: str | None = None
+):
     """The router's ``zenoh.Config``: the file (if any), then these settings over it."""
     import zenoh
 
@@ -75,8 +92,11 @@ def router_config(*, listen: Sequence[str] = (), connect: Sequence[str] = (),
     # the file's listen endpoints count only if it sets them: Zenoh's own default for a
     # router is tcp/[::]:7447, every interface, which is not ours
     file_listen = conf.get_json("listen/endpoints")
-    if listen or file_listen == zenoh.Config().get_json("listen/endpoints") or not \
-            _has_endpoints(json.loads(file_listen or "null")):
+    if (
+        listen
+        or file_listen == zenoh.Config().get_json("listen/endpoints")
+        or not _has_endpoints(json.loads(file_listen or "null"))
+    ):
         conf.insert_json5("listen/endpoints", json.dumps(list(listen) or [DEFAULT_LISTEN]))
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
@@ -103,8 +123,11 @@ def serve(conf, *, stop: threading.Event, out=sys.stdout) -> int:
         endpoints = json.loads(conf.get_json("listen/endpoints"))
         if isinstance(endpoints, dict):
             endpoints = endpoints.get("router", [])
-        print(f"ncs router: listening on {', '.join(endpoints)} (zid {session.zid()})",
-              file=out, flush=True)
+        print(
+            f"ncs router: listening on {', '.join(endpoints)} (zid {session.zid()})",
+            file=out,
+            flush=True,
+        )
         while not stop.wait(0.5):
             pass
         print("ncs router: stopping", file=out, flush=True)
@@ -120,8 +143,9 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        conf = router_config(listen=args.listen, connect=args.connect,
-                             config_file=args.zenoh_config)
+        conf = router_config(
+            listen=args.listen, connect=args.connect, config_file=args.zenoh_config
+        )
         return serve(conf, stop=stop)
     finally:
         for s, h in previous.items():
@@ -151,10 +175,17 @@ class RouterProcess:
     "ns1"]`` to run it in a network namespace.
     """
 
-    def __init__(self, listen: Sequence[str] = (DEFAULT_LISTEN,), *,
-                 config_file: str | None = None, connect: Sequence[str] = (),
-                 prefix: Sequence[str] = (), cwd: str | os.PathLike[str] | None = None,
-                 ready_timeout_s: float = 20.0, stop_timeout_s: float = 5.0) -> None:
+    def __init__(
+        self,
+        listen: Sequence[str] = (DEFAULT_LISTEN,),
+        *,
+        config_file: str | None = None,
+        connect: Sequence[str] = (),
+        prefix: Sequence[str] = (),
+        cwd: str | os.PathLike[str] | None = None,
+        ready_timeout_s: float = 20.0,
+        stop_timeout_s: float = 5.0,
+    ) -> None:
         self.listen = list(listen)
         self.argv = [*prefix, sys.executable, "-m", "ncs.router"]
         for e in self.listen:
@@ -185,9 +216,16 @@ class RouterProcess:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        self.proc = subprocess.Popen(self.argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, cwd=self.cwd, env=env, text=True,
-                                     start_new_session=True)
+        self.proc = subprocess.Popen(
+            self.argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            cwd=self.cwd,
+            env=env,
+            text=True,
+            start_new_session=True,
+        )
         lines = self.output = []
         ready = threading.Event()
 
@@ -205,8 +243,10 @@ class RouterProcess:
         if not ready.wait(self.ready_timeout_s) or not self.banner:
             self.stop()
             tail = "\n".join(lines[-10:])
-            raise RuntimeError(f"router {' '.join(self.argv)} did not start within "
-                               f"{self.ready_timeout_s:.0f} s:\n{tail}")
+            raise RuntimeError(
+                f"router {' '.join(self.argv)} did not start within "
+                f"{self.ready_timeout_s:.0f} s:\n{tail}"
+            )
         return self
 
     def stop(self) -> int | None:

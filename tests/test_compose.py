@@ -51,8 +51,12 @@ MAINS = {
     "ncs.recorder": "ncs.recorder",
     "ncs.router": "ncs.router",
 }
-ROLE_OF_MODULE = {"scheduler": "scheduler", "plant_node": "plant",
-                  "controller_node": "controller", "ncs.recorder": "recorder"}
+ROLE_OF_MODULE = {
+    "scheduler": "scheduler",
+    "plant_node": "plant",
+    "controller_node": "controller",
+    "ncs.recorder": "recorder",
+}
 
 
 def zenohd_parser() -> argparse.ArgumentParser:
@@ -84,8 +88,11 @@ def pyproject() -> dict:
 
 @pytest.fixture(scope="module")
 def scenario() -> sc.Scenario:
-    return sc.load("scenarios/round-robin.toml") if Path.cwd() == ROOT else \
-        sc.load(ROOT / "scenarios" / "round-robin.toml")
+    return (
+        sc.load("scenarios/round-robin.toml")
+        if Path.cwd() == ROOT
+        else sc.load(ROOT / "scenarios" / "round-robin.toml")
+    )
 
 
 def ncs_services(compose: dict) -> dict[str, dict]:
@@ -94,8 +101,9 @@ def ncs_services(compose: dict) -> dict[str, dict]:
 
 def command_of(service: dict) -> list[str]:
     cmd = service["command"]
-    assert isinstance(cmd, list) and all(isinstance(a, str) for a in cmd), \
+    assert isinstance(cmd, list) and all(isinstance(a, str) for a in cmd), (
         f"command must be an exec-form list of strings, got {cmd!r}"
+    )
     return cmd
 
 
@@ -128,8 +136,10 @@ def parse_with_real_parser(module: str, argv: list[str]) -> argparse.Namespace:
         raise _Parsed(real(self, args, namespace))
 
     err = io.StringIO()
-    with mock.patch.object(argparse.ArgumentParser, "parse_args", capture), \
-            contextlib.redirect_stderr(err):
+    with (
+        mock.patch.object(argparse.ArgumentParser, "parse_args", capture),
+        contextlib.redirect_stderr(err),
+    ):
         try:
             mod.main(argv)
         except _Parsed as p:
@@ -168,11 +178,17 @@ def test_router_command_is_a_zenohd_command(compose) -> None:
 
 
 def test_commands_are_what_the_launcher_would_start(compose, scenario) -> None:
-    kids = launcher.plan(scenario, run_id=RUN_ID,
-                         net=NetConfig(connect=(ROUTER_ENDPOINT,), listen=(), mode="client"),
-                         out=Path("runs/compose.mcap"), ticks=scenario.run.ticks,
-                         mode=scenario.run.mode, tick_period=None, group=False,
-                         zenoh_config=WAIT_CONFIG)
+    kids = launcher.plan(
+        scenario,
+        run_id=RUN_ID,
+        net=NetConfig(connect=(ROUTER_ENDPOINT,), listen=(), mode="client"),
+        out=Path("runs/compose.mcap"),
+        ticks=scenario.run.ticks,
+        mode=scenario.run.mode,
+        tick_period=None,
+        group=False,
+        zenoh_config=WAIT_CONFIG,
+    )
     expected = {k.name.replace("/", "-"): ["python", *k.argv[1:]] for k in kids}
     got = {name: command_of(s) for name, s in ncs_services(compose).items()}
     assert got == expected
@@ -246,8 +262,9 @@ def test_dockerfile_pins_its_base_and_installs_from_pyproject(pyproject) -> None
     froms = [ln.split()[1] for ln in lines if ln.upper().startswith("FROM ")]
     assert froms, "no FROM"
     for image in froms:
-        assert re.fullmatch(r"python:\d+\.\d+\.\d+-slim-[a-z]+", image), \
+        assert re.fullmatch(r"python:\d+\.\d+\.\d+-slim-[a-z]+", image), (
             f"base image {image!r} is not pinned to a patch release"
+        )
     req = pyproject["project"]["requires-python"]
     minor = re.search(r"python:(\d+\.\d+)", froms[0]).group(1)
     assert req == f">={minor}", f"base image Python {minor} vs requires-python {req}"
@@ -255,11 +272,19 @@ def test_dockerfile_pins_its_base_and_installs_from_pyproject(pyproject) -> None
     # anything named with a version in the Dockerfile must agree with pyproject.toml
     pins = _pins(pyproject)
     for pkg, ver in re.findall(r"([A-Za-z0-9_.\-]+)==([0-9][\w.\-]*)", text):
-        assert pins.get(pkg.lower()) == ver, f"Dockerfile pins {pkg}=={ver}, pyproject " \
-            f"{pins.get(pkg.lower())}"
+        assert pins.get(pkg.lower()) == ver, (
+            f"Dockerfile pins {pkg}=={ver}, pyproject {pins.get(pkg.lower())}"
+        )
     # the files the services read are in the image
-    for d in ("scenarios/", "config/", "ncs/", "scheduler/", "plant_node/",
-              "controller_node/", "schemas/"):
+    for d in (
+        "scenarios/",
+        "config/",
+        "ncs/",
+        "scheduler/",
+        "plant_node/",
+        "controller_node/",
+        "schemas/",
+    ):
         assert f"COPY {d}" in text, d
 
 
@@ -286,9 +311,15 @@ def test_compose_commands_run_the_scenario_on_loopback(compose, tmp_path) -> Non
             cmd = [endpoint if a == ROUTER_ENDPOINT else a for a in cmd]
             cmd = [str(out) if a == "runs/compose.mcap" else a for a in cmd]
             log = open(tmp_path / f"{name}.log", "wb")  # noqa: SIM115 - closed with the process
-            procs[name] = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-                                           stdin=subprocess.DEVNULL, env=env,
-                                           start_new_session=True)
+            procs[name] = subprocess.Popen(
+                cmd,
+                cwd=ROOT,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=env,
+                start_new_session=True,
+            )
             log.close()
         time.sleep(1.0)  # every process is now waiting for the router (client-wait.json5)
         with RouterProcess([endpoint], cwd=ROOT):
@@ -304,8 +335,9 @@ def test_compose_commands_run_the_scenario_on_loopback(compose, tmp_path) -> Non
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.pid, signal.SIGKILL)
                 p.wait(timeout=10)
-    assert export_csv(out, tmp_path / "export.csv") == \
-        simulate_csv(ROOT / "scenarios" / "round-robin.toml", tmp_path / "simulate.csv")
+    assert export_csv(out, tmp_path / "export.csv") == simulate_csv(
+        ROOT / "scenarios" / "round-robin.toml", tmp_path / "simulate.csv"
+    )
 
 
 def export_csv(recording: Path, dest: Path) -> bytes:
@@ -321,7 +353,18 @@ def simulate_csv(scenario_path: Path, dest: Path) -> bytes:
     from ncs.cli import cmd_simulate
 
     with contextlib.redirect_stdout(io.StringIO()):
-        assert cmd_simulate(argparse.Namespace(
-            scenario=scenario_path, ticks=None, csv=str(dest), out=None, loops=None,
-            solver="sqp", no_progress=True)) == 0
+        assert (
+            cmd_simulate(
+                argparse.Namespace(
+                    scenario=scenario_path,
+                    ticks=None,
+                    csv=str(dest),
+                    out=None,
+                    loops=None,
+                    solver="sqp",
+                    no_progress=True,
+                )
+            )
+            == 0
+        )
     return dest.read_bytes()

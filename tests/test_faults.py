@@ -88,9 +88,11 @@ class Observer:
     def wait(self, pred, timeout: float, what: str) -> None:
         with self.cond:
             if not self.cond.wait_for(pred, timeout):
-                raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what} "
-                                     f"(ticks seen: {self.ticks[-1:] or 'none'}, "
-                                     f"nodes: {sorted(self.pids)})")
+                raise AssertionError(
+                    f"timed out after {timeout:.0f} s waiting for {what} "
+                    f"(ticks seen: {self.ticks[-1:] or 'none'}, "
+                    f"nodes: {sorted(self.pids)})"
+                )
 
     def last_tick(self) -> int:
         with self.cond:
@@ -114,8 +116,9 @@ class Run:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.stdout, self.stderr = self.proc.communicate(timeout=10)
-            raise AssertionError(f"ncs run did not end within {timeout:.0f} s of the fault:\n"
-                                 f"{self.stderr[-2000:]}") from None
+            raise AssertionError(
+                f"ncs run did not end within {timeout:.0f} s of the fault:\n{self.stderr[-2000:]}"
+            ) from None
         return time.monotonic() - t0
 
 
@@ -143,16 +146,41 @@ def a_run(router: RouterProcess, tmp_path: Path, *, run_id: str, mode: str):
     out = tmp_path / f"{run_id}.mcap"
     with open_session(NetConfig(connect=(router.endpoint,), listen=(), mode="client")) as s:
         obs = Observer(s, run_id)
-        subs = [s.declare_subscriber(keys.tick(run_id), obs.on_tick),
-                s.declare_subscriber(keys.every_node(run_id), obs.on_status)]
-        argv = [sys.executable, "-m", "ncs.cli", "run", str(SCENARIO), "--out", str(out),
-                "--connect", router.endpoint, "--run-id", run_id, "--mode", mode,
-                "--ticks", str(LONG_RUN_TICKS[mode]), "--no-progress", "--timeout", "300"]
+        subs = [
+            s.declare_subscriber(keys.tick(run_id), obs.on_tick),
+            s.declare_subscriber(keys.every_node(run_id), obs.on_status),
+        ]
+        argv = [
+            sys.executable,
+            "-m",
+            "ncs.cli",
+            "run",
+            str(SCENARIO),
+            "--out",
+            str(out),
+            "--connect",
+            router.endpoint,
+            "--run-id",
+            run_id,
+            "--mode",
+            mode,
+            "--ticks",
+            str(LONG_RUN_TICKS[mode]),
+            "--no-progress",
+            "--timeout",
+            "300",
+        ]
         if mode == "realtime":
             argv += ["--tick-period", "0.02"]
-        proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                stdin=subprocess.DEVNULL, text=True,
-                                env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        proc = subprocess.Popen(
+            argv,
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
         run = Run(proc, out, run_id, obs)
         try:
             yield run
@@ -167,9 +195,14 @@ def a_run(router: RouterProcess, tmp_path: Path, *, run_id: str, mode: str):
 
 
 def wait_for_fault_point(run: Run, mode: str, need: str | None = None) -> int:
-    run.obs.wait(lambda: max(run.obs.ticks, default=-1) >= FAULT_AT_TICK[mode]
-                 and (need is None or need in run.obs.pids), START_TIMEOUT_S,
-                 f"tick {FAULT_AT_TICK[mode]}" + (f" and {need}'s pid" if need else ""))
+    run.obs.wait(
+        lambda: (
+            max(run.obs.ticks, default=-1) >= FAULT_AT_TICK[mode]
+            and (need is None or need in run.obs.pids)
+        ),
+        START_TIMEOUT_S,
+        f"tick {FAULT_AT_TICK[mode]}" + (f" and {need}'s pid" if need else ""),
+    )
     return run.obs.last_tick()
 
 
@@ -178,8 +211,10 @@ def check_recording(run: Run, *, seen_up_to: int, truncated_ok: bool = False) ->
     rec = open_recording(run.out)  # raises if it is not MCAP at all
     if not truncated_ok:
         assert not rec.truncated, rec.warnings
-    ticks = {decode(Tick, d).t for _tp, _s, _ns, d in
-             rec.iter([keys.tick(run.run_id)], log_time_order=False)}
+    ticks = {
+        decode(Tick, d).t
+        for _tp, _s, _ns, d in rec.iter([keys.tick(run.run_id)], log_time_order=False)
+    }
     if truncated_ok:  # a killed recorder: what it wrote is readable, the run's header first
         assert rec.metadata()["run"]["run_id"] == run.run_id
         return {"rec": rec, "ticks": ticks}
@@ -206,19 +241,24 @@ def test_kill_9_of_a_node_ends_the_run_with_its_name(router, tmp_path, node, mod
         os.kill(pid, signal.SIGKILL)
         took = run.wait_end(END_BOUND_S)
     assert run.proc.returncode == 1, (run.proc.returncode, run.stderr[-2000:])
-    assert re.search(rf"process {re.escape(node)} failed \(exit killed by signal SIGKILL\)",
-                     run.stderr), run.stderr[-2000:]
+    assert re.search(
+        rf"process {re.escape(node)} failed \(exit killed by signal SIGKILL\)", run.stderr
+    ), run.stderr[-2000:]
     got = check_recording(run, seen_up_to=t_fault, truncated_ok=node == "recorder")
     assert took < END_BOUND_S
     if node != "recorder":
         # the recording names the dead node too: the scheduler's RunStop says it vanished
         # (when the scheduler saw it before the launcher stopped the run), and the recorder
         # lists it among the nodes that sent no final status
-        stops = [decode(RunStop, d).detail for _tp, _s, _ns, d in
-                 got["rec"].iter([keys.run_stop(run_id)], log_time_order=False)]
+        stops = [
+            decode(RunStop, d).detail
+            for _tp, _s, _ns, d in got["rec"].iter([keys.run_stop(run_id)], log_time_order=False)
+        ]
         without_final = got["meta"]["nodes_without_final_status"].split(",")
-        assert node in without_final or any(f"node {node} disappeared" in d for d in stops), \
-            (without_final, stops)
+        assert node in without_final or any(f"node {node} disappeared" in d for d in stops), (
+            without_final,
+            stops,
+        )
 
 
 # ----------------------------------------------------------------------------- garbage
@@ -227,14 +267,24 @@ def test_kill_9_of_a_node_ends_the_run_with_its_name(router, tmp_path, node, mod
 def test_garbage_flood_on_the_run_keys_is_rejected_and_recorded(router, tmp_path) -> None:
     """Garbage on every kind of key while a lockstep run goes on: it still equals simulate."""
     run_id = "garbage"
-    targets = [keys.tick(run_id), keys.apply(run_id), keys.channel_event(run_id),
-               keys.measurement(run_id, "loop-a"), keys.reply(run_id, "loop-b"),
-               keys.state(run_id, "loop-c"), keys.node_status(run_id, "plant/loop-a"),
-               keys.run_start(run_id), keys.run_stop(run_id), f"ncs/{run_id}/no/such/key"]
+    targets = [
+        keys.tick(run_id),
+        keys.apply(run_id),
+        keys.channel_event(run_id),
+        keys.measurement(run_id, "loop-a"),
+        keys.reply(run_id, "loop-b"),
+        keys.state(run_id, "loop-c"),
+        keys.node_status(run_id, "plant/loop-a"),
+        keys.run_start(run_id),
+        keys.run_stop(run_id),
+        f"ncs/{run_id}/no/such/key",
+    ]
     stop = threading.Event()
     sent = [0]
-    with open_session(NetConfig(connect=(router.endpoint,), listen=(), mode="client")) as evil, \
-            a_run(router, tmp_path, run_id=run_id, mode="lockstep") as run:
+    with (
+        open_session(NetConfig(connect=(router.endpoint,), listen=(), mode="client")) as evil,
+        a_run(router, tmp_path, run_id=run_id, mode="lockstep") as run,
+    ):
 
         def flood() -> None:
             # 0xff: field 31 with wire type 7, which no protobuf message can start with
@@ -262,8 +312,10 @@ def test_garbage_flood_on_the_run_keys_is_rejected_and_recorded(router, tmp_path
     invalid = sum(n for tp, n in counts.items() if tp.endswith("/_invalid"))
     assert invalid > 0, counts
     assert int(got["meta"]["invalid"]) == invalid
-    events = [decode(ChannelEvent, d) for _tp, _s, _ns, d in
-              rec.iter([keys.channel_event(run_id)], log_time_order=False)]
+    events = [
+        decode(ChannelEvent, d)
+        for _tp, _s, _ns, d in rec.iter([keys.channel_event(run_id)], log_time_order=False)
+    ]
     assert any(e.kind == ChannelEventKind.PROTOCOL_ERROR for e in events)
     # and none of it changed the closed loop: the first 60 ticks are those of simulate
     assert _states_csv(run.out, 60) == _simulate_csv(tmp_path, 60)
@@ -283,8 +335,17 @@ def _simulate_csv(tmp_path: Path, ticks: int) -> list[str]:
 
     dest = tmp_path / "simulate.csv"
     with contextlib.redirect_stdout(io.StringIO()):
-        cmd_simulate(argparse.Namespace(scenario=SCENARIO, ticks=ticks, csv=str(dest),
-                                        out=None, loops=None, solver="sqp", no_progress=True))
+        cmd_simulate(
+            argparse.Namespace(
+                scenario=SCENARIO,
+                ticks=ticks,
+                csv=str(dest),
+                out=None,
+                loops=None,
+                solver="sqp",
+                no_progress=True,
+            )
+        )
     return dest.read_text().splitlines()
 
 
@@ -312,10 +373,13 @@ def _launcher_handles_sigterm() -> bool:
     return "SIGTERM" in inspect.getsource(launcher)
 
 
-@pytest.mark.xfail(not _launcher_handles_sigterm(), strict=True,
-                   reason="ncs/launcher.py has no SIGTERM handler: the launcher dies at once, "
-                   "its children (own sessions) run on without it and nothing says why (bug "
-                   "reported with a patch)")
+@pytest.mark.xfail(
+    not _launcher_handles_sigterm(),
+    strict=True,
+    reason="ncs/launcher.py has no SIGTERM handler: the launcher dies at once, "
+    "its children (own sessions) run on without it and nothing says why (bug "
+    "reported with a patch)",
+)
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_sigterm_to_the_launcher_stops_the_run_and_finalises(router, tmp_path, mode) -> None:
     with a_run(router, tmp_path, run_id=f"sigterm-{mode}", mode=mode) as run:
@@ -323,12 +387,14 @@ def test_sigterm_to_the_launcher_stops_the_run_and_finalises(router, tmp_path, m
         run.proc.send_signal(signal.SIGTERM)
         run.wait_end(END_BOUND_S)
         assert run.proc.returncode in (130, 143), (run.proc.returncode, run.stderr[-2000:])
-        assert re.search(r"ncs run: .*(SIGTERM|terminated|interrupted)", run.stderr), \
-            run.stderr[-2000:]
+        assert re.search(r"ncs run: .*(SIGTERM|terminated|interrupted)", run.stderr), run.stderr[
+            -2000:
+        ]
         # the children must be gone with it, not run on
         deadline = time.monotonic() + END_BOUND_S
         while time.monotonic() < deadline and any(
-                _is_ours(p, run.run_id) for p in run.obs.pids.values()):
+            _is_ours(p, run.run_id) for p in run.obs.pids.values()
+        ):
             time.sleep(0.1)
         alive = [n for n, p in run.obs.pids.items() if _is_ours(p, run.run_id)]
         assert not alive, f"still running after the launcher got SIGTERM: {alive}"

@@ -75,8 +75,7 @@ def _skip_reason() -> str | None:
 
 
 SKIP = _skip_reason()
-pytestmark = [pytest.mark.integration,
-              pytest.mark.skipif(SKIP is not None, reason=SKIP or "")]
+pytestmark = [pytest.mark.integration, pytest.mark.skipif(SKIP is not None, reason=SKIP or "")]
 
 
 def sh(*argv: str, ns: str | None = None, check: bool = True) -> subprocess.CompletedProcess:
@@ -92,8 +91,22 @@ def netem_available() -> bool:
     sh("ip", "netns", "add", ns)
     try:
         sh("ip", "link", "set", "lo", "up", ns=ns)
-        return sh("tc", "qdisc", "add", "dev", "lo", "root", "netem", "delay", "1ms",
-                  ns=ns, check=False).returncode == 0
+        return (
+            sh(
+                "tc",
+                "qdisc",
+                "add",
+                "dev",
+                "lo",
+                "root",
+                "netem",
+                "delay",
+                "1ms",
+                ns=ns,
+                check=False,
+            ).returncode
+            == 0
+        )
     finally:
         sh("ip", "netns", "del", ns, check=False)
 
@@ -139,8 +152,18 @@ class TunLink:
     ``delay_s`` (as ``netem delay .. loss ..`` on ns_a's egress); the other way they pass.
     """
 
-    def __init__(self, ns_a: str, addr_a: str, ns_b: str, addr_b: str, *, delay_s: float,
-                 loss: float, seed: int = 1, name: str = "wan0") -> None:
+    def __init__(
+        self,
+        ns_a: str,
+        addr_a: str,
+        ns_b: str,
+        addr_b: str,
+        *,
+        delay_s: float,
+        loss: float,
+        seed: int = 1,
+        name: str = "wan0",
+    ) -> None:
         self.delay_s, self.loss = delay_s, loss
         self.rng = random.Random(seed)
         self.fd_a = _open_tun_in(ns_a, name)
@@ -217,25 +240,58 @@ class Lab:
     def wire(self, host: str, k: int) -> None:
         """Host ``host`` on the bridge: eth0 = 10.77.0.<10+k>/24."""
         ns, rns = self.hosts[host], self.router_ns
-        sh("ip", "link", "add", "eth0", "netns", ns, "type", "veth", "peer", "name", f"vh{k}",
-           "netns", rns)
+        sh(
+            "ip",
+            "link",
+            "add",
+            "eth0",
+            "netns",
+            ns,
+            "type",
+            "veth",
+            "peer",
+            "name",
+            f"vh{k}",
+            "netns",
+            rns,
+        )
         sh("ip", "link", "set", f"vh{k}", "master", "br0", ns=rns)
         sh("ip", "link", "set", f"vh{k}", "up", ns=rns)
         self.addr[host] = f"{SUBNET}.{10 + k}"
         sh("ip", "addr", "add", f"{self.addr[host]}/24", "dev", "eth0", ns=ns)
         sh("ip", "link", "set", "eth0", "up", ns=ns)
 
-    def wire_impaired(self, host: str, k: int, *, delay_ms: int, loss_pct: int,
-                      netem: bool) -> str:
+    def wire_impaired(self, host: str, k: int, *, delay_ms: int, loss_pct: int, netem: bool) -> str:
         """Host ``host`` with delay and loss on its way to the router; says how."""
         if netem:
             self.wire(host, k)
-            sh("tc", "qdisc", "add", "dev", "eth0", "root", "netem", "delay", f"{delay_ms}ms",
-               "loss", f"{loss_pct}%", ns=self.hosts[host])
+            sh(
+                "tc",
+                "qdisc",
+                "add",
+                "dev",
+                "eth0",
+                "root",
+                "netem",
+                "delay",
+                f"{delay_ms}ms",
+                "loss",
+                f"{loss_pct}%",
+                ns=self.hosts[host],
+            )
             return f"tc netem delay {delay_ms}ms loss {loss_pct}% on eth0"
         here, there = f"10.77.{100 + k}.2", f"10.77.{100 + k}.1"
-        self.links.append(TunLink(self.hosts[host], here, self.router_ns, there,
-                                  delay_s=delay_ms / 1000, loss=loss_pct / 100, seed=k))
+        self.links.append(
+            TunLink(
+                self.hosts[host],
+                here,
+                self.router_ns,
+                there,
+                delay_s=delay_ms / 1000,
+                loss=loss_pct / 100,
+                seed=k,
+            )
+        )
         sh("ip", "route", "add", f"{SUBNET}.0/24", "dev", "wan0", ns=self.hosts[host])
         self.addr[host] = here
         return f"user-space TUN link, delay {delay_ms}ms loss {loss_pct}% (no netem here)"
@@ -259,10 +315,15 @@ class Procs:
     def start(self, name: str, ns: str, argv: list[str]) -> subprocess.Popen:
         path = self.logdir / (name.replace("/", "_") + ".log")
         with open(path, "wb") as log:
-            p = subprocess.Popen(["ip", "netns", "exec", ns, *argv], cwd=ROOT, stdout=log,
-                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                 env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                 start_new_session=True)
+            p = subprocess.Popen(
+                ["ip", "netns", "exec", ns, *argv],
+                cwd=ROOT,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                start_new_session=True,
+            )
         self.procs[name] = p
         return p
 
@@ -289,8 +350,11 @@ class Procs:
 @pytest.fixture
 def lab():
     scenario = sc.load(SCENARIO)
-    names = ["recorder", "scheduler", *(f"{r}/{lp.name}" for r in ("plant", "controller")
-                                        for lp in scenario.loops)]
+    names = [
+        "recorder",
+        "scheduler",
+        *(f"{r}/{lp.name}" for r in ("plant", "controller") for lp in scenario.loops),
+    ]
     lab = Lab(names)
     try:
         yield lab
@@ -298,32 +362,50 @@ def lab():
         lab.close()
 
 
-def run_in_lab(lab: Lab, tmp_path: Path, *, run_id: str, mode: str,
-               tick_period: float | None, ticks: int | None = None) -> tuple[Path, Procs]:
+def run_in_lab(
+    lab: Lab,
+    tmp_path: Path,
+    *,
+    run_id: str,
+    mode: str,
+    tick_period: float | None,
+    ticks: int | None = None,
+) -> tuple[Path, Procs]:
     scenario = sc.load(SCENARIO)
     out = tmp_path / f"{run_id}.mcap"
-    kids = launcher.plan(scenario, run_id=run_id,
-                         net=NetConfig(connect=(ROUTER_ENDPOINT,), listen=(), mode="client"),
-                         out=out, ticks=ticks or scenario.run.ticks, mode=mode,
-                         tick_period=tick_period, group=False)
+    kids = launcher.plan(
+        scenario,
+        run_id=run_id,
+        net=NetConfig(connect=(ROUTER_ENDPOINT,), listen=(), mode="client"),
+        out=out,
+        ticks=ticks or scenario.run.ticks,
+        mode=mode,
+        tick_period=tick_period,
+        group=False,
+    )
     assert sorted(k.name for k in kids) == sorted(lab.hosts)
     procs = Procs(tmp_path)
-    router = RouterProcess([ROUTER_ENDPOINT], prefix=["ip", "netns", "exec", lab.router_ns],
-                           cwd=ROOT)
+    router = RouterProcess(
+        [ROUTER_ENDPOINT], prefix=["ip", "netns", "exec", lab.router_ns], cwd=ROOT
+    )
     try:
         with router:
             for k in kids:
                 procs.start(k.name, lab.hosts[k.name], k.argv)
             # each process is in a network namespace of its own
             time.sleep(0.3)
-            inodes = {n: os.stat(f"/proc/{p.pid}/ns/net").st_ino for n, p in procs.procs.items()
-                      if p.poll() is None}
+            inodes = {
+                n: os.stat(f"/proc/{p.pid}/ns/net").st_ino
+                for n, p in procs.procs.items()
+                if p.poll() is None
+            }
             inodes["router"] = os.stat(f"/proc/{router.pid}/ns/net").st_ino
             assert len(set(inodes.values())) == len(kids) + 1, inodes
             codes = procs.wait_all(RUN_TIMEOUT_S)
         logs = "\n".join(f"--- {n}\n{procs.log(n)}" for n in procs.procs)
-        assert codes == dict.fromkeys(procs.procs, 0), f"exit codes {codes}\n{logs}\n" \
-            f"--- router\n" + "\n".join(router.output[-10:])
+        assert codes == dict.fromkeys(procs.procs, 0), (
+            f"exit codes {codes}\n{logs}\n--- router\n" + "\n".join(router.output[-10:])
+        )
     finally:
         procs.kill_all()
     return out, procs
@@ -333,9 +415,20 @@ def reference_csv(dest: Path) -> bytes:
     from ncs.cli import cmd_simulate
 
     with contextlib.redirect_stdout(io.StringIO()):
-        assert cmd_simulate(argparse.Namespace(
-            scenario=SCENARIO, ticks=None, csv=str(dest), out=None, loops=None,
-            solver="sqp", no_progress=True)) == 0
+        assert (
+            cmd_simulate(
+                argparse.Namespace(
+                    scenario=SCENARIO,
+                    ticks=None,
+                    csv=str(dest),
+                    out=None,
+                    loops=None,
+                    solver="sqp",
+                    no_progress=True,
+                )
+            )
+            == 0
+        )
     return dest.read_bytes()
 
 
@@ -353,8 +446,7 @@ def test_lockstep_across_namespaces_equals_simulate(lab: Lab, tmp_path: Path) ->
     for k, host in enumerate(lab.hosts):
         lab.wire(host, k)
     assert len(set(lab.addr.values())) == len(lab.hosts)
-    out, _ = run_in_lab(lab, tmp_path, run_id="netns-lockstep", mode="lockstep",
-                        tick_period=None)
+    out, _ = run_in_lab(lab, tmp_path, run_id="netns-lockstep", mode="lockstep", tick_period=None)
     rec = open_recording(out)
     assert not rec.truncated
     assert export_csv(out, tmp_path / "export.csv") == reference_csv(tmp_path / "sim.csv")
@@ -372,8 +464,9 @@ def test_realtime_with_delay_and_loss_records_deadline_misses(lab: Lab, tmp_path
     out, _ = run_in_lab(lab, tmp_path, run_id=run_id, mode="realtime", tick_period=0.02)
     rec = open_recording(out)
     assert not rec.truncated
-    events = [decode(ChannelEvent, data) for _t, _s, _ns, data in
-              rec.iter([keys.channel_event(run_id)])]
+    events = [
+        decode(ChannelEvent, data) for _t, _s, _ns, data in rec.iter([keys.channel_event(run_id)])
+    ]
     loop = [lp.name for lp in sc.load(SCENARIO).loops].index(IMPAIRED.split("/")[1])
     stamp = {}
     grants: dict[int, set[int]] = collections.defaultdict(set)
@@ -386,8 +479,10 @@ def test_realtime_with_delay_and_loss_records_deadline_misses(lab: Lab, tmp_path
     # the link really delays: every reply of the impaired loop reaches the recorder (through
     # the router, on other links) at least 30 ms after its tick
     names = [lp.name for lp in sc.load(SCENARIO).loops]
-    delays_ms = [(ns - stamp[decode(ControllerReply, d).t]) / 1e6 for _t, _s, ns, d in
-                 rec.iter([keys.reply(run_id, names[loop])])]
+    delays_ms = [
+        (ns - stamp[decode(ControllerReply, d).t]) / 1e6
+        for _t, _s, ns, d in rec.iter([keys.reply(run_id, names[loop])])
+    ]
     assert len(delays_ms) >= 18 and min(delays_ms) >= 29.0, delays_ms
     # and the scheduler records it: grants whose reply missed its deadline (10 ms after the
     # tick), by loop. The reply of the impaired loop needs >= 30 ms: ideally every grant of
@@ -400,8 +495,10 @@ def test_realtime_with_delay_and_loss_records_deadline_misses(lab: Lab, tmp_path
         if e.kind == ChannelEventKind.DEADLINE_MISS and "reply" in e.detail and m:
             missed[e.loop].add(int(m.group(1)))
     counts = {i: len(missed[i] & grants[i]) for i in range(len(names))}
-    summary = (f"{IMPAIRED} ({how}): reply deadline missed on {counts[loop]} of its 20 "
-               f"grants; by loop {counts}; reply delay min {min(delays_ms):.1f} ms")
+    summary = (
+        f"{IMPAIRED} ({how}): reply deadline missed on {counts[loop]} of its 20 "
+        f"grants; by loop {counts}; reply delay min {min(delays_ms):.1f} ms"
+    )
     assert counts[loop] >= 1, summary
     assert counts[loop] >= max(counts.values()), summary
     if lab.links:

@@ -105,7 +105,7 @@ def _decode_address(hex_addr: str) -> str:
     if len(ip_hex) == 8:
         ip = ".".join(str(b) for b in bytes.fromhex(ip_hex)[::-1])
         return f"{ip}:{port}"
-    words = [bytes.fromhex(ip_hex[i:i + 8])[::-1].hex() for i in range(0, 32, 8)]
+    words = [bytes.fromhex(ip_hex[i : i + 8])[::-1].hex() for i in range(0, 32, 8)]
     return f"[{''.join(words)}]:{port}"
 
 
@@ -131,14 +131,15 @@ def test_a_peer_without_listen_endpoints_does_not_listen_beyond_loopback() -> No
 
 @pytest.fixture(scope="module")
 def auth_router():
-    with RouterProcess([f"tcp/127.0.0.1:{free_port()}"], config_file=ROUTER_AUTH,
-                       cwd=ROOT) as r:
+    with RouterProcess([f"tcp/127.0.0.1:{free_port()}"], config_file=ROUTER_AUTH, cwd=ROOT) as r:
         yield r
 
 
 def client(router: RouterProcess, config_file: str | None):
-    return open_session(NetConfig(connect=(router.endpoint,), listen=(), mode="client"),
-                        config_file=None if config_file is None else str(ROOT / config_file))
+    return open_session(
+        NetConfig(connect=(router.endpoint,), listen=(), mode="client"),
+        config_file=None if config_file is None else str(ROOT / config_file),
+    )
 
 
 def intruder_peer(router: RouterProcess):
@@ -171,11 +172,16 @@ def _settle() -> None:
 
 def test_control_without_auth_an_intruder_hears_and_speaks() -> None:
     """The same intruder against a router without router-auth.json5: it gets in both ways."""
-    with RouterProcess([f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT) as plain, \
-            client(plain, None) as node, intruder_peer(plain) as evil:
+    with (
+        RouterProcess([f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT) as plain,
+        client(plain, None) as node,
+        intruder_peer(plain) as evil,
+    ):
         node_inbox, evil_inbox = Inbox(), Inbox()
-        subs = [node.declare_subscriber(keys.everything(RUN), node_inbox),
-                evil.declare_subscriber(keys.everything(RUN), evil_inbox)]
+        subs = [
+            node.declare_subscriber(keys.everything(RUN), node_inbox),
+            evil.declare_subscriber(keys.everything(RUN), evil_inbox),
+        ]
         deadline = time.monotonic() + DELIVERY_TIMEOUT_S
         while not evil.info.routers_zid() and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -210,17 +216,24 @@ def test_wrong_password_is_refused(auth_router, tmp_path) -> None:
     bad = tmp_path / "bad.json5"
     bad.write_text('{transport: {auth: {usrpwd: {user: "ncs", password: "guess"}}}}')
     with pytest.raises(ConfigError, match="cannot open a Zenoh session"):
-        open_session(NetConfig(connect=(auth_router.endpoint,), listen=(), mode="client"),
-                     config_file=str(bad))
+        open_session(
+            NetConfig(connect=(auth_router.endpoint,), listen=(), mode="client"),
+            config_file=str(bad),
+        )
 
 
 def test_peer_without_credentials_neither_reads_nor_writes(auth_router) -> None:
     key = keys.state(RUN, "loop-a")
-    with client(auth_router, CLIENT_AUTH) as good, client(auth_router, CLIENT_AUTH) as other, \
-            intruder_peer(auth_router) as evil:
+    with (
+        client(auth_router, CLIENT_AUTH) as good,
+        client(auth_router, CLIENT_AUTH) as other,
+        intruder_peer(auth_router) as evil,
+    ):
         good_inbox, evil_inbox = Inbox(), Inbox()
-        subs = [good.declare_subscriber(keys.everything(RUN), good_inbox),
-                evil.declare_subscriber(keys.everything(RUN), evil_inbox)]
+        subs = [
+            good.declare_subscriber(keys.everything(RUN), good_inbox),
+            evil.declare_subscriber(keys.everything(RUN), evil_inbox),
+        ]
         _settle()
         for i in range(5):
             evil.put(key, b"\xffevil%d" % i)
@@ -237,11 +250,16 @@ def test_peer_without_credentials_neither_reads_nor_writes(auth_router) -> None:
 
 def test_viewer_receives_but_cannot_publish(auth_router) -> None:
     key = keys.tick(RUN)
-    with client(auth_router, CLIENT_AUTH) as node, client(auth_router, CLIENT_AUTH) as node2, \
-            client(auth_router, VIEWER_AUTH) as viewer:
+    with (
+        client(auth_router, CLIENT_AUTH) as node,
+        client(auth_router, CLIENT_AUTH) as node2,
+        client(auth_router, VIEWER_AUTH) as viewer,
+    ):
         node_inbox, viewer_inbox = Inbox(), Inbox()
-        subs = [node.declare_subscriber(keys.everything(RUN), node_inbox),
-                viewer.declare_subscriber(keys.everything(RUN), viewer_inbox)]
+        subs = [
+            node.declare_subscriber(keys.everything(RUN), node_inbox),
+            viewer.declare_subscriber(keys.everything(RUN), viewer_inbox),
+        ]
         _settle()
         for i in range(3):
             viewer.put(key, b"viewer%d" % i)
@@ -252,7 +270,8 @@ def test_viewer_receives_but_cannot_publish(auth_router) -> None:
         time.sleep(QUIET_S)
         assert node_inbox.payloads() == [b"node%d" % i for i in range(3)]
         assert sorted(viewer_inbox.payloads()) == sorted(
-            [b"node%d" % i for i in range(3)] + [b"viewer%d" % i for i in range(3)])
+            [b"node%d" % i for i in range(3)] + [b"viewer%d" % i for i in range(3)]
+        )
         for s in subs:
             s.undeclare()
 
@@ -260,8 +279,10 @@ def test_viewer_receives_but_cannot_publish(auth_router) -> None:
 def test_access_control_denies_keys_outside_ncs(auth_router) -> None:
     with client(auth_router, CLIENT_AUTH) as a, client(auth_router, CLIENT_AUTH) as b:
         inbox = Inbox()
-        subs = [a.declare_subscriber("other/**", inbox),
-                a.declare_subscriber(keys.everything(RUN), inbox)]
+        subs = [
+            a.declare_subscriber("other/**", inbox),
+            a.declare_subscriber(keys.everything(RUN), inbox),
+        ]
         _settle()
         b.put("other/x", b"outside")
         b.put(keys.tick(RUN), b"inside")
@@ -282,8 +303,13 @@ def test_a_run_through_the_auth_router_is_closed_to_intruders(auth_router, tmp_p
     with intruder_peer(auth_router) as evil:
         heard = Inbox()
         evil_sub = evil.declare_subscriber(keys.everything(run_id), heard)
-        targets = [keys.tick(run_id), keys.apply(run_id), keys.reply(run_id, "loop-a"),
-                   keys.state(run_id, "loop-b"), keys.run_stop(run_id)]
+        targets = [
+            keys.tick(run_id),
+            keys.apply(run_id),
+            keys.reply(run_id, "loop-a"),
+            keys.state(run_id, "loop-b"),
+            keys.run_stop(run_id),
+        ]
 
         def flood() -> None:
             while not stop.is_set():
@@ -295,8 +321,14 @@ def test_a_run_through_the_auth_router_is_closed_to_intruders(auth_router, tmp_p
         t = threading.Thread(target=flood, daemon=True)
         t.start()
         try:
-            rep = launch(scenario, out=tmp_path / "run.mcap", connect=auth_router.endpoint,
-                         run_id=run_id, zenoh_config=str(ROOT / CLIENT_AUTH), timeout_s=120)
+            rep = launch(
+                scenario,
+                out=tmp_path / "run.mcap",
+                connect=auth_router.endpoint,
+                run_id=run_id,
+                zenoh_config=str(ROOT / CLIENT_AUTH),
+                timeout_s=120,
+            )
         finally:
             stop.set()
             t.join(5)
@@ -314,9 +346,17 @@ def test_a_run_through_the_auth_router_is_closed_to_intruders(auth_router, tmp_p
 
     cmd_export(argparse.Namespace(recording=rep.out, csv=str(tmp_path / "run.csv")))
     with contextlib.redirect_stdout(io.StringIO()):
-        cmd_simulate(argparse.Namespace(scenario=ROOT / "scenarios" / "round-robin.toml",
-                                        ticks=None, csv=str(tmp_path / "sim.csv"), out=None,
-                                        loops=None, solver="sqp", no_progress=True))
+        cmd_simulate(
+            argparse.Namespace(
+                scenario=ROOT / "scenarios" / "round-robin.toml",
+                ticks=None,
+                csv=str(tmp_path / "sim.csv"),
+                out=None,
+                loops=None,
+                solver="sqp",
+                no_progress=True,
+            )
+        )
     assert (tmp_path / "run.csv").read_bytes() == (tmp_path / "sim.csv").read_bytes()
 
 
@@ -332,8 +372,9 @@ def test_tls_router_config_keeps_the_same_login_and_access_control() -> None:
         assert json.loads(tls.get_json(key)) == json.loads(plain.get_json(key)), key
     client_plain = zenoh.Config.from_file(str(CONFIG / "client-auth.json5"))
     client_tls = zenoh.Config.from_file(str(CONFIG / "client-tls-auth.json5"))
-    assert json.loads(client_tls.get_json("transport/auth")) == \
-        json.loads(client_plain.get_json("transport/auth"))
+    assert json.loads(client_tls.get_json("transport/auth")) == json.loads(
+        client_plain.get_json("transport/auth")
+    )
 
 
 @pytest.fixture(scope="module")
@@ -346,34 +387,46 @@ def tls_tree(tmp_path_factory):
         pytest.skip("openssl is not installed (needed to make the test certificates)")
     root = tmp_path_factory.mktemp("tls-tree")
     shutil.copytree(CONFIG, root / "config" / "zenoh")
-    r = subprocess.run(["sh", "config/zenoh/make-tls.sh", "127.0.0.1", "localhost"], cwd=root,
-                       capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        ["sh", "config/zenoh/make-tls.sh", "127.0.0.1", "localhost"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 0, r.stderr
     tls = root / "config" / "zenoh" / "tls"
-    assert {"ca.pem", "ca.key", "router.pem", "router.key", ".gitignore"} <= \
-        {p.name for p in tls.iterdir()}
+    assert {"ca.pem", "ca.key", "router.pem", "router.key", ".gitignore"} <= {
+        p.name for p in tls.iterdir()
+    }
     assert (tls / ".gitignore").read_text().strip() == "*"
     return root
 
 
 @pytest.fixture(scope="module")
 def tls_router(tls_tree):
-    with RouterProcess([f"tls/127.0.0.1:{free_port()}"],
-                       config_file="config/zenoh/router-tls-auth.json5", cwd=tls_tree) as r:
+    with RouterProcess(
+        [f"tls/127.0.0.1:{free_port()}"],
+        config_file="config/zenoh/router-tls-auth.json5",
+        cwd=tls_tree,
+    ) as r:
         yield r
 
 
 def _tls_client(endpoint: str, config_file: str | None):
-    return open_session(NetConfig(connect=(endpoint,), listen=(), mode="client"),
-                        config_file=config_file)
+    return open_session(
+        NetConfig(connect=(endpoint,), listen=(), mode="client"), config_file=config_file
+    )
 
 
 def test_tls_with_credentials_works(tls_router, tls_tree, monkeypatch) -> None:
     monkeypatch.chdir(tls_tree)  # the configuration's paths are relative to the tree
     for host in ("127.0.0.1", "localhost"):  # both names are in the certificate
         ep = tls_router.endpoint.replace("127.0.0.1", host)
-        with _tls_client(ep, "config/zenoh/client-tls-auth.json5") as a, \
-                _tls_client(ep, "config/zenoh/client-tls-auth.json5") as b:
+        with (
+            _tls_client(ep, "config/zenoh/client-tls-auth.json5") as a,
+            _tls_client(ep, "config/zenoh/client-tls-auth.json5") as b,
+        ):
             inbox = Inbox()
             sub = a.declare_subscriber(keys.everything(RUN), inbox)
             _settle()
@@ -383,8 +436,9 @@ def test_tls_with_credentials_works(tls_router, tls_tree, monkeypatch) -> None:
             sub.undeclare()
 
 
-def test_tls_refuses_plain_tcp_untrusted_and_anonymous(tls_router, tls_tree, monkeypatch,
-                                                       tmp_path) -> None:
+def test_tls_refuses_plain_tcp_untrusted_and_anonymous(
+    tls_router, tls_tree, monkeypatch, tmp_path
+) -> None:
     monkeypatch.chdir(tls_tree)
     port = tls_router.endpoint.rsplit(":", 1)[1]
     with pytest.raises(ConfigError):  # plain TCP to the TLS port
@@ -392,27 +446,43 @@ def test_tls_refuses_plain_tcp_untrusted_and_anonymous(tls_router, tls_tree, mon
     with pytest.raises(ConfigError):  # TLS without trusting the run's CA
         _tls_client(tls_router.endpoint, "config/zenoh/client-auth.json5")
     anonymous = tmp_path / "anonymous.json5"
-    anonymous.write_text('{transport: {link: {tls: {root_ca_certificate: '
-                         f'"{tls_tree}/config/zenoh/tls/ca.pem"}}}}}}')
+    anonymous.write_text(
+        "{transport: {link: {tls: {root_ca_certificate: "
+        f'"{tls_tree}/config/zenoh/tls/ca.pem"}}}}}}'
+    )
     with pytest.raises(ConfigError):  # TLS with the CA but no credentials
         _tls_client(tls_router.endpoint, str(anonymous))
 
 
 @pytest.mark.integration
-def test_a_run_over_tls_with_credentials_equals_simulate(tls_router, tls_tree, monkeypatch,
-                                                         tmp_path) -> None:
+def test_a_run_over_tls_with_credentials_equals_simulate(
+    tls_router, tls_tree, monkeypatch, tmp_path
+) -> None:
     monkeypatch.chdir(tls_tree)  # the children inherit it: relative paths still resolve
     scenario = sc.load(ROOT / "scenarios" / "round-robin.toml")
-    rep = launch(scenario, out=tmp_path / "tls.mcap", connect=tls_router.endpoint,
-                 run_id="sec-tls", zenoh_config="config/zenoh/client-tls-auth.json5",
-                 timeout_s=120)
+    rep = launch(
+        scenario,
+        out=tmp_path / "tls.mcap",
+        connect=tls_router.endpoint,
+        run_id="sec-tls",
+        zenoh_config="config/zenoh/client-tls-auth.json5",
+        timeout_s=120,
+    )
     assert rep.returncode == 0, rep.message
     from ncs.cli import cmd_simulate
     from ncs.export import cmd_export
 
     cmd_export(argparse.Namespace(recording=rep.out, csv=str(tmp_path / "run.csv")))
     with contextlib.redirect_stdout(io.StringIO()):
-        cmd_simulate(argparse.Namespace(scenario=ROOT / "scenarios" / "round-robin.toml",
-                                        ticks=None, csv=str(tmp_path / "sim.csv"), out=None,
-                                        loops=None, solver="sqp", no_progress=True))
+        cmd_simulate(
+            argparse.Namespace(
+                scenario=ROOT / "scenarios" / "round-robin.toml",
+                ticks=None,
+                csv=str(tmp_path / "sim.csv"),
+                out=None,
+                loops=None,
+                solver="sqp",
+                no_progress=True,
+            )
+        )
     assert (tmp_path / "run.csv").read_bytes() == (tmp_path / "sim.csv").read_bytes()
