@@ -314,7 +314,7 @@ _IPOPT_REF = {**ocp_mod._IPOPT_OPTS}
 def alternative_configs() -> dict[str, tuple[str, str, Callable[[dict], dict]]]:
     """name -> (plugin, transcription, options for a problem's transcription)."""
     return {
-        "sqp+qrqp regularize (ours)": ("sqpmethod", "single", lambda tr: _sqp("qrqp", _QRQP_QUIET)),
+        "sqp+qrqp regularize (old)": ("sqpmethod", "single", lambda tr: _sqp("qrqp", _QRQP_QUIET)),
         "sqp+qrqp eigen-clip": ("sqpmethod", "single", lambda tr: _sqp("qrqp", _QRQP_QUIET, **FIX)),
         "sqp+qrqp no convexify": (
             "sqpmethod",

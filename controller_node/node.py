@@ -32,8 +32,7 @@ def serve(
     for lp in hosted:
         node.subscribe(keys.measurement(run_id, lp.name), Measurement)
     node.subscribe(keys.run_stop(run_id), RunStop)
-    for lp in hosted:
-        node.token(f"controller/{lp.name}")
+    node.join(scenario, [f"controller/{lp.name}" for lp in hosted])
     node.status(NodeState.READY, f"loops={','.join(loops)}")
     handled = 0
     try:

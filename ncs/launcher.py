@@ -218,7 +218,7 @@ def launch(
     progress: bool = False,
     env: dict[str, str] | None = None,
     port: int | None = None,
-    hub_mode: str = "peer",
+    hub_mode: str | None = None,
     rerun: str | None = None,
 ) -> RunReport:
     """Run ``scenario`` as processes; ``port``: the hub's port on 127.0.0.1 (default: free)."""
@@ -227,6 +227,7 @@ def launch(
     mode = mode or scenario.run.mode
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    hub_mode = hub_mode or os.environ.get("NCS_HUB_MODE", "peer")
     session, node_net = _open_hub(connect, port, zenoh_config, hub_mode)
     logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
     scenario = _on_disk(scenario, logdir)

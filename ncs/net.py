@@ -105,10 +105,20 @@ def zenoh_config(net: NetConfig, *, config_file: str | None = None):
     return conf
 
 
+_LOGGING = []
+
+
 def open_session(net: NetConfig, *, config_file: str | None = None):
-    """Open a Zenoh session; use as a context manager so it is always closed."""
+    """Open a Zenoh session; use as a context manager so it is always closed.
+
+    Zenoh's own warnings (links closed, leases expired) go to stderr, so they land in the
+    node's log next to ours (``RUST_LOG`` overrides the level).
+    """
     import zenoh
 
+    if not _LOGGING:
+        zenoh.init_log_from_env_or("warn")
+        _LOGGING.append(True)
     try:
         return zenoh.open(zenoh_config(net, config_file=config_file))
     except zenoh.ZError as exc:

@@ -23,13 +23,24 @@ import zenoh
 
 from ncs.net import NetConfig, open_session
 from schemas import keys
-from schemas.errors import ProtocolError
+from schemas import scenario as sc
+from schemas.errors import ProtocolError, RunError
 from schemas.messages import ChannelEvent, ChannelEventKind, NodeState, NodeStatus, decode, encode
 
 log = logging.getLogger(__name__)
 
 
-LINGER_TIMEOUT_S = 5.0  # a node waits this long at most for the recorder's final status
+LINGER_TIMEOUT_S = 5.0
+READY_PREFIX = "ready/"  # alive/ready/<node>: the node has seen every other node of the run
+
+
+def run_nodes(scenario: sc.Scenario) -> set[str]:
+    """Every node a run needs: scheduler, recorder, a plant and a controller per loop."""
+    loops = {f"{role}/{lp.name}" for lp in scenario.loops for role in ("plant", "controller")}
+    return {
+        "scheduler",
+        "recorder",
+    } | loops  # a node waits this long at most for the recorder's final status
 
 
 class Stop(Exception):
@@ -50,6 +61,7 @@ class Node:
         self._pubs: dict[str, Any] = {}
         self._keep: list[Any] = []
         self._stop = threading.Event()
+        self.arrived_ns = 0  # arrival (monotonic ns) of the item next() returned last
         self._recorder_seen = threading.Event()
         self._recorder_done = threading.Event()
         self._lock = threading.Lock()
@@ -153,6 +165,50 @@ class Node:
         )
         self._keep.append(tok)
 
+    def join(
+        self, scenario: sc.Scenario, names: list[str] | None = None, timeout_s: float = 60.0
+    ) -> None:
+        """Declare ``names`` (default: this node) alive, wait until every node of the run is
+        alive here, then declare them ready (``alive/ready/<name>``).
+
+        A node that sees another's token has also seen the subscriptions declared before
+        it, so once every node is ready, every message of the run has a route to every
+        subscriber: before that barrier, messages sent right after a peer joined were lost.
+        The scheduler starts tick 0 only when all are ready. Subscribe before joining.
+        """
+        names = names or [self.node]
+        for n in names:
+            self.token(n)
+        need = run_nodes(scenario)
+        seen: set[str] = set()
+        ready = threading.Event()
+        prefix = keys.liveliness(self.run_id, "x")[:-1]
+
+        def on_token(sample: Any) -> None:
+            who = str(sample.key_expr)[len(prefix) :]
+            if sample.kind == zenoh.SampleKind.PUT:
+                seen.add(who)
+            if need <= seen:
+                ready.set()
+
+        sub = self.session.liveliness().declare_subscriber(
+            keys.every_liveliness(self.run_id), on_token, history=True
+        )
+        try:
+            deadline = time.monotonic() + timeout_s
+            while not ready.wait(0.05):
+                if self._stop.is_set():
+                    raise Stop()
+                if time.monotonic() > deadline:
+                    missing = ", ".join(sorted(need - seen))
+                    raise RunError(
+                        f"{self.node}: timed out after {timeout_s:.0f} s waiting for: {missing}"
+                    )
+        finally:
+            sub.undeclare()
+        for n in names:
+            self.token(READY_PREFIX + n)
+
     # -- receiving
 
     def subscribe(self, key: str, schema: type | None = None) -> None:
@@ -166,7 +222,7 @@ class Node:
             except ProtocolError as exc:
                 self.inbox.put(("__protocol_error__", (k, str(exc))))
                 return
-            self.inbox.put((k, msg))
+            self.inbox.put((k, msg, time.monotonic_ns()))
 
         self._keep.append(self.session.declare_subscriber(key, on_sample))
 
@@ -182,13 +238,16 @@ class Node:
         self._keep.append(self.session.liveliness().declare_subscriber(key, on_token, history=True))
 
     def next(self, timeout: float | None) -> tuple[str, Any] | None:
-        """The next inbox item, None on timeout; raises Stop when asked to stop.
+        """The next inbox item ``(key, msg)``, None on timeout; raises Stop when asked to
+        stop, ahead of any backlog. ``arrived_ns`` is then the item's arrival (monotonic).
 
         Protocol errors are logged, counted and published as channel events here,
         once, and never reach the caller.
         """
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
+            if self._stop.is_set():
+                raise Stop()
             left = None if deadline is None else max(0.0, deadline - time.monotonic())
             try:
                 item = self.inbox.get(timeout=left)
@@ -199,18 +258,25 @@ class Node:
             if item[0] == "__protocol_error__":
                 self.protocol_error(*item[1])
                 continue
+            if len(item) == 3:
+                self.arrived_ns = item[2]
+                return item[:2]
+            self.arrived_ns = time.monotonic_ns()
             return item
 
     def protocol_error(self, key: str, detail: str) -> None:
+        """Count a rejected message; log and publish an event for the first ten and then for
+        every thousandth, so that a flood of garbage cannot flood the log or the bus."""
         self.protocol_errors += 1
-        log.error("%s: protocol error on %s: %s", self.node, key, detail)
+        n = self.protocol_errors
+        if n > 10 and n % 1000:
+            return
+        log.error("%s: protocol error #%d on %s: %s", self.node, n, key, detail)
         ev = ChannelEvent(
             t=-1,
             stamp_ns=time.time_ns(),
             loop=-1,
             kind=ChannelEventKind.PROTOCOL_ERROR,
-            delay_ticks=0,
-            lateness_ns=0,
-            detail=f"{self.node} rejected a message on {key}: {detail}"[:500],
+            detail=f"{self.node} rejected message #{n} on {key}: {detail}"[:500],
         )
         self.publish(keys.channel_event(self.run_id), ev)

@@ -68,7 +68,10 @@ class Recorder:
         except ProtocolError as exc:
             with self.lock:
                 self.invalid += 1
-            log.error("protocol error on %s: %s (kept raw on %s/_invalid)", key, exc, key)
+                n = self.invalid
+            if n <= 10 or n % 1000 == 0:  # a flood of garbage must not flood the log
+                log.error("protocol error #%d on %s: %s (kept raw on %s/_invalid)", n, key, exc,
+                          key)
             self.writer.write(key + "/_invalid", "", data, log_time_ns=now)
             return
         self.writer.write(
@@ -134,7 +137,7 @@ def serve(
     rec.on_control = lambda key, msg: node.inbox.put((key, msg))
     try:
         node.session.declare_subscriber(keys.everything(run_id), rec.on_sample)
-        node.token()
+        node.join(scenario)
         node.status(NodeState.READY, f"recording to {out}")
         started: set[str] = set()
         finals: dict[str, NodeStatus] = {}

@@ -33,8 +33,7 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -
     node.subscribe(keys.tick(run_id), Tick)
     node.subscribe(keys.apply(run_id), Apply)
     node.subscribe(keys.run_stop(run_id), RunStop)
-    for lp in hosted:
-        node.token(f"plant/{lp.name}")
+    node.join(scenario, [f"plant/{lp.name}" for lp in hosted])
     node.status(NodeState.READY, f"loops={','.join(loops)}")
     applied = -1
     try:

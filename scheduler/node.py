@@ -27,7 +27,7 @@ import time
 from dataclasses import dataclass
 
 from ncs.net import add_network_flags, net_config
-from ncs.node import Node, Stop
+from ncs.node import READY_PREFIX, Node, Stop, run_nodes
 from scheduler.core import ChannelCore, event
 from schemas import keys
 from schemas import scenario as sc
@@ -85,11 +85,6 @@ def versions() -> dict[str, str]:
     return out
 
 
-def required_nodes(scenario: sc.Scenario, *, recorder: bool = True) -> set[str]:
-    need = {f"{role}/{lp.name}" for lp in scenario.loops for role in ("plant", "controller")}
-    return need | ({"recorder"} if recorder else set())
-
-
 class SchedulerRun:
     """One run's clock loop on the bus; ``run()`` returns the exit code (see ``serve``)."""
 
@@ -102,7 +97,6 @@ class SchedulerRun:
         ticks: int,
         clock: Clock,
         reply_timeout_s: float,
-        recorder: bool,
     ) -> None:
         self.scenario, self.run_id, self.node = scenario, run_id, node
         self.ticks, self.clock, self.reply_timeout_s = ticks, clock, reply_timeout_s
@@ -110,7 +104,8 @@ class SchedulerRun:
         self.names = [lp.name for lp in scenario.loops]
         self.k_tick, self.k_apply = keys.tick(run_id), keys.apply(run_id)
         self.k_event = keys.channel_event(run_id)
-        self.need = required_nodes(scenario, recorder=recorder)
+        self.need = run_nodes(scenario)
+        self.need_ready = {READY_PREFIX + n for n in self.need}
         self.prefix = keys.liveliness(run_id, "x")[:-1]
         self.alive: set[str] = set()
         self.started = False
@@ -121,7 +116,6 @@ class SchedulerRun:
         node.subscribe(keys.every_loop(run_id, "reply"), ControllerReply)
         node.subscribe(keys.every_loop(run_id, "state"), PlantState)
         node.watch_liveliness(keys.every_liveliness(run_id))
-        node.token()
 
     # -- helpers
 
@@ -158,7 +152,7 @@ class SchedulerRun:
         """A reply after its grant's deadline: one miss with its lateness, sent next tick."""
         self.overdue.discard((msg.loop, msg.t))
         self.misses += 1
-        lateness = time.monotonic_ns() - self.clock.reply_deadline_ns(msg.t)
+        lateness = self.node.arrived_ns - self.clock.reply_deadline_ns(msg.t)
         self._event(
             msg.loop,
             ChannelEventKind.DEADLINE_MISS,
@@ -170,11 +164,13 @@ class SchedulerRun:
     # -- phases
 
     def wait_ready(self, timeout_s: float) -> None:
+        """Join the run, then wait until every node has seen every other (all ready)."""
+        self.node.join(self.scenario, timeout_s=timeout_s)
         deadline = time.monotonic() + timeout_s
-        while not self.need <= self.alive:
+        while not self.need_ready <= self.alive:
             item = self.node.next(max(0.0, deadline - time.monotonic()))
             if item is None:
-                missing = ", ".join(sorted(self.need - self.alive))
+                missing = ", ".join(sorted(self.need_ready - self.alive))
                 raise RunError(f"timed out after {timeout_s:.0f} s waiting for: {missing}")
             if item[0] == "__alive__":
                 self._alive(item[1])
@@ -194,10 +190,18 @@ class SchedulerRun:
                 break
             msg = item[1]
             if isinstance(msg, ControllerReply):
-                if msg.t == t and msg.loop in waiting:
+                # in real time, what arrived after the deadline is late even if it is only
+                # read now (the scheduler itself may be behind)
+                on_time = (
+                    not self.clock.realtime
+                    or self.node.arrived_ns <= self.clock.reply_deadline_ns(msg.t)
+                )
+                if msg.t == t and msg.loop in waiting and on_time:
                     waiting.discard(msg.loop)
                     replies[msg.loop] = msg
                 else:
+                    if msg.t == t:
+                        waiting.discard(msg.loop)
                     self._late_reply(msg)
         return replies
 
@@ -307,7 +311,6 @@ def serve(
     clock: Clock,
     ready_timeout_s: float = 60.0,
     reply_timeout_s: float = 30.0,
-    recorder: bool = True,
 ) -> int:
     """Wait until every node is alive, run ``ticks`` ticks, publish RunStop; exit code."""
     return SchedulerRun(
@@ -317,7 +320,6 @@ def serve(
         ticks=ticks,
         clock=clock,
         reply_timeout_s=reply_timeout_s,
-        recorder=recorder,
     ).run(ready_timeout_s)
 
 
@@ -348,7 +350,6 @@ def main(argv: list[str] | None = None) -> int:
         metavar="S",
         help="lockstep: a missing reply or state is an error after this long",
     )
-    p.add_argument("--no-recorder", action="store_true", help="do not wait for a recorder")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s scheduler: %(message)s")
     try:
@@ -375,7 +376,6 @@ def main(argv: list[str] | None = None) -> int:
                     clock=clock,
                     ready_timeout_s=args.ready_timeout,
                     reply_timeout_s=args.reply_timeout,
-                    recorder=not args.no_recorder,
                 )
             except Stop:
                 node.status(NodeState.FAILED, "interrupted before the run started")

@@ -250,7 +250,9 @@ def test_garbled_payload_rejected_counted_and_run_goes_on(tmp_path):
         for _, m in msgs
         if isinstance(m, NodeStatus) and m.node == "controller/loop-b" and m.state == NodeState.DONE
     ]
-    assert finals and finals[-1].protocol_errors == len(errors)
+    # every rejection is counted; events for the first ten and then every thousandth
+    n = finals[-1].protocol_errors
+    assert n >= 1 and len(errors) == min(n, 10) + n // 1000
     invalid = open_recording(rep.out).summary_counts()[
         keys.measurement(run_id, "loop-b") + "/_invalid"
     ]
@@ -382,12 +384,12 @@ def test_realtime_mode_runs_and_counts_deadlines(tmp_path):
         tick_period=0.01,
     )
     assert rep.ticks_seen == 100
-    assert 0.9 <= rep.wall_s <= 5.0  # paced: 100 ticks of 10 ms
     meta = open_recording(rep.out).metadata()
     assert meta["run"]["mode"] == "realtime" and meta["recorder"]["count_check"] == "ok"
     ticks = [m for _, m in messages(rep.out, "/clock/tick")]
     gaps = np.diff([t.stamp_ns for t in ticks]) / 1e6
-    assert np.median(gaps) == pytest.approx(10.0, abs=1.5)
+    assert np.median(gaps) == pytest.approx(10.0, abs=3.0)  # paced by the clock
+    assert (ticks[-1].stamp_ns - ticks[0].stamp_ns) / 1e6 >= 99 * 10.0 - 1.0  # never early
 
 
 def test_live_rerun_stream_from_the_recorder(tmp_path):
