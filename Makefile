@@ -16,6 +16,7 @@ run: $(STAMP)
 	$(BIN)/ncs run scenarios/paper.toml --out runs/paper.mcap
 
 test: $(STAMP)
+	$(BIN)/ruff check .
 	$(BIN)/pytest
 
 bench: $(STAMP)

@@ -83,6 +83,13 @@ def register(sub) -> None:
         action="store_true",
         help="all plants in one process and all controllers in another",
     )
+    p.add_argument(
+        "--hub",
+        choices=("peer", "router"),
+        default="peer",
+        help="the launcher's own session: a peer the nodes join as peers (default), or an "
+        "embedded Zenoh router the nodes join as clients (a star: one link per node)",
+    )
     p.add_argument("--run-id", help="run id (default: a new unique one)")
     p.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file for every process")
     p.add_argument(
@@ -133,6 +140,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             timeout_s=args.timeout,
             progress=not args.no_progress,
             rerun=args.rerun,
+            hub_mode=args.hub,
         )
     finally:
         signal.signal(signal.SIGTERM, previous)
@@ -227,7 +235,7 @@ def launch(
     mode = mode or scenario.run.mode
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    hub_mode = hub_mode or os.environ.get("NCS_HUB_MODE", "peer")
+    hub_mode = hub_mode or "peer"
     session, node_net = _open_hub(connect, port, zenoh_config, hub_mode)
     logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
     scenario = _on_disk(scenario, logdir)
