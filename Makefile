@@ -14,6 +14,7 @@ $(STAMP): pyproject.toml
 
 run: $(STAMP)
 	$(BIN)/ncs run scenarios/paper.toml --out runs/paper.mcap
+	$(BIN)/ncs inspect runs/paper.mcap
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -29,17 +29,24 @@ def make_V(loop: LoopSpec) -> ca.Function:
 def contraction_ratio(A, B, P, M: int) -> float:
     """Worst case over ``x0`` of ``min_u V(x(M)) / V(x0)`` (linear, unconstrained, spec §2).
 
-    The largest generalised eigenvalue of ``(A^M)' (P - P C (C'PC)^+ C' P) A^M``
-    against ``P``, computed with the Cholesky factor of ``P``.
+    The spec's number, the largest generalised eigenvalue of
+    ``(A^M)' (P - P C (C'PC)^+ C' P) A^M`` against ``P``, computed without forming the
+    pseudo-inverse of ``C'PC`` (hopelessly ill-conditioned for long blocks: it gave 1e12
+    where the truth is 0 at M = 40). With ``P = L L'`` and ``z = L' x0``,
+    ``min_u |L'(A^M x0 + C u)|^2 = |(I - Q Q') L' A^M L^-T z|^2`` where ``Q`` is an
+    orthonormal basis of the range of ``L' C``, so the ratio is the squared spectral norm
+    of ``(I - Q Q') L' A^M L^-T``.
     """
     A, B, P = (np.asarray(a, float) for a in (A, B, P))
+    L = np.linalg.cholesky(P)
     AM = np.linalg.matrix_power(A, M)
     C = np.hstack([np.linalg.matrix_power(A, M - 1 - i) @ B for i in range(M)])
-    G = C.T @ P @ C
-    Q = AM.T @ (P - P @ C @ np.linalg.pinv(G) @ C.T @ P) @ AM
-    Linv = np.linalg.inv(np.linalg.cholesky(P))
-    S = Linv @ Q @ Linv.T
-    return float(np.linalg.eigvalsh((S + S.T) / 2).max())
+    U, sv, _ = np.linalg.svd(L.T @ C, full_matrices=False)
+    rank = int((sv > sv.max() * max(C.shape) * np.finfo(float).eps).sum()) if sv.size else 0
+    Q = U[:, :rank]
+    R = L.T @ AM @ np.linalg.inv(L.T)
+    R = R - Q @ (Q.T @ R)
+    return float(np.linalg.norm(R, 2) ** 2)
 
 
 def alg3_horizon_bound(M: int, d: float, c: float) -> float | None:

@@ -57,6 +57,7 @@ _SQP_OPTS = {
     "error_on_fail": False,
 }
 _STALLED = "Search_Direction_Becomes_Too_Small"
+_IPOPT_STALLED = ("Search_Direction_Becomes_Too_Small", "Solved_To_Acceptable_Level")
 _IPOPT_OPTS = {
     "print_time": False,
     "error_on_fail": False,
@@ -217,7 +218,10 @@ class Ocp:
             r = self._ipopt(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
             st = self._ipopt.stats()
             iters += int(st.get("iter_count", 0))
-            success = bool(st["success"])
+            # IPOPT too may stop at the optimum short of its tolerance: same rule as for SQP
+            success = bool(st["success"]) or (
+                st["return_status"] in _IPOPT_STALLED and self._point_ok(r, p, bound)
+            )
         elapsed = time.perf_counter_ns() - t_start
         wopt = np.asarray(r["x"], float).reshape(-1)
         # interior-point solvers may leave bounds by their relaxation (1e-8): clip to the box

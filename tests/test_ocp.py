@@ -143,6 +143,13 @@ def test_ratio_formula_against_brute_force_minimisation():
         assert worst >= 0.97 * ratio - 1e-12  # sampling approaches the worst case
 
 
+def test_ratio_stays_exact_for_long_blocks():
+    """For M >= 3 the reference plant is deadbeat: the ratio is 0, also for long blocks where
+    the Gram matrix C'PC is hopelessly ill-conditioned (pinv gave 1e12 at M = 40)."""
+    for M in (3, 6, 12, 28, 40):
+        assert contraction_ratio(A, B, P, M) < 1e-9, M
+
+
 def test_reference_example_smallest_M_is_3():
     cert = certify(loop_spec(c=0.9))
     assert cert.method == "exact" and cert.smallest_M == 3
