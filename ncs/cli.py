@@ -13,6 +13,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from ncs.argtypes import positive_int
 from schemas import scenario as sc
 from schemas.errors import ConfigError, NcsError, ProtocolError
 
@@ -33,16 +34,6 @@ COMMAND_MODULES: tuple[str, ...] = (
 )  # noqa: E501
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="ncs",
@@ -54,7 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="run a scenario in-process (no bus): the reference")
     s.add_argument("scenario", type=Path, help="scenario TOML file")
-    s.add_argument("--ticks", type=_positive_int, help="number of ticks (default: [run] ticks)")
+    s.add_argument("--ticks", type=positive_int, help="number of ticks (default: [run] ticks)")
     s.add_argument("--csv", metavar="PATH", help="write one row per loop and tick ('-' = stdout)")
     s.add_argument(
         "--out",
@@ -74,10 +65,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("certify", help="smallest M for which each loop's V is an M-step fs-CLF")
     c.add_argument("scenario", type=Path)
-    c.add_argument("--max-M", type=_positive_int, default=10, help="largest M to try (10)")
+    c.add_argument("--max-M", type=positive_int, default=10, help="largest M to try (10)")
     c.add_argument(
         "--samples",
-        type=_positive_int,
+        type=positive_int,
         default=64,
         help="sampled states per M when no exact formula applies (64)",
     )

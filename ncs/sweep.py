@@ -50,6 +50,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from ncs.argtypes import nonneg_int, positive_int
+from ncs.argtypes import ratio as ratio_arg
 from schemas import scenario as sc
 from schemas.errors import ConfigError, RunError
 
@@ -964,36 +966,6 @@ def plot_png(path: str | Path, results: Sequence[PointResult], *, mode: str,
 # --------------------------------------------------------------------------- CLI
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v}")
-    return v
-
-
-def _ratio(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0 < v < 1:
-        raise argparse.ArgumentTypeError(f"expected a ratio in (0, 1), got {v}")
-    return v
-
-
 HELP = """\
 Runs, not guesses: which schedule period (or periodic access sequence) keeps every loop stable,
 at what cost. Each point is written as DIR/<label>.toml (re-run it with `ncs simulate`), run, and
@@ -1025,19 +997,19 @@ def register(subparsers) -> None:
     what.add_argument("--period", metavar="A..B", help="sweep the round-robin period from A to B")
     what.add_argument("--sequences", action="store_true",
                       help="search periodic access sequences (with --max-period)")
-    p.add_argument("--max-period", type=_positive_int, metavar="K",
+    p.add_argument("--max-period", type=positive_int, metavar="K",
                    help="longest access sequence (with --sequences)")
-    p.add_argument("--min-period", type=_positive_int, metavar="K",
+    p.add_argument("--min-period", type=positive_int, metavar="K",
                    help="shortest access sequence (default: the number of loops)")
     p.add_argument("--no-prune", action="store_true",
                    help="sequence search without the pruning rules (complete up to rotation)")
-    p.add_argument("--top", type=_positive_int, default=10,
+    p.add_argument("--top", type=positive_int, default=10,
                    help="rows of the sequence ranking to print (10)")
     p.add_argument("--loops", help="comma-separated loop names to keep (default: all)")
     p.add_argument("--keep-M", default=None, metavar="LOOPS",
                    help="pin M to the scenario's value for the comma-separated loops, or 'all' "
                    "(default: M of every Algorithm 1 and 2 loop follows the period)")
-    p.add_argument("--jobs", type=_positive_int, default=1, metavar="K",
+    p.add_argument("--jobs", type=positive_int, default=1, metavar="K",
                    help="run K points in parallel processes (1)")
     p.add_argument("--bus", action="store_true",
                    help="run every point as a real multi-process run (`ncs run`) instead of "
@@ -1045,13 +1017,13 @@ def register(subparsers) -> None:
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="output directory (default: runs/sweep-<scenario name>)")
     p.add_argument("--json", action="store_true", help="print a JSON object instead of tables")
-    p.add_argument("--ticks", type=_positive_int, help="ticks per run (default: [run] ticks)")
-    p.add_argument("--seed", type=_nonneg_int, help="seed of every run (default: [run] seed)")
-    p.add_argument("--settle", type=_ratio, default=DEFAULT_SETTLE,
+    p.add_argument("--ticks", type=positive_int, help="ticks per run (default: [run] ticks)")
+    p.add_argument("--seed", type=nonneg_int, help="seed of every run (default: [run] seed)")
+    p.add_argument("--settle", type=ratio_arg, default=DEFAULT_SETTLE,
                    help=f"stable if V at the end <= SETTLE * V(x0) ({DEFAULT_SETTLE:g})")
-    p.add_argument("--transient", type=_nonneg_int, metavar="TICKS",
+    p.add_argument("--transient", type=nonneg_int, metavar="TICKS",
                    help="ticks of transient left out of max|x| (default: half the run)")
-    p.add_argument("--samples", type=_positive_int, default=64,
+    p.add_argument("--samples", type=positive_int, default=64,
                    help="sampled states for certification when no exact formula applies (64)")
     p.add_argument("--solver", choices=("sqp", "ipopt"), default="sqp", help="NLP solver (sqp)")
     p.add_argument("--no-record", action="store_true", help="no MCAP (or CSV) per point")
