@@ -278,7 +278,7 @@ def launch(
                 k.err_path = logdir / (k.name.replace("/", "_") + ".log")
                 with open(k.err_path, "wb") as err:
                     k.proc = subprocess.Popen(
-                        k.argv,
+                        [*k.argv, "--exit-with-parent"],  # no orphans if we are killed
                         stdout=err,
                         stderr=subprocess.STDOUT,
                         stdin=subprocess.DEVNULL,

@@ -67,6 +67,12 @@ def add_network_flags(p: argparse.ArgumentParser, *, node: bool = True) -> None:
         default="peer",
         help="Zenoh session mode (client: through a router given by --connect)",
     )
+    if node:
+        p.add_argument(
+            "--exit-with-parent",
+            action="store_true",
+            help="stop (as on SIGINT) when the parent process exits; the launcher sets it",
+        )
     p.add_argument(
         "--zenoh-config",
         metavar="JSON5",

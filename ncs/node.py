@@ -49,7 +49,14 @@ class Stop(Exception):
 
 class Node:
     def __init__(
-        self, *, role: str, name: str, run_id: str, net: NetConfig, config_file: str | None = None
+        self,
+        *,
+        role: str,
+        name: str,
+        run_id: str,
+        net: NetConfig,
+        config_file: str | None = None,
+        exit_with_parent: bool = False,
     ) -> None:
         self.role, self.name, self.run_id = role, name, run_id
         self.node = f"{role}/{name}" if name else role
@@ -65,13 +72,25 @@ class Node:
         self._recorder_seen = threading.Event()
         self._recorder_done = threading.Event()
         self._lock = threading.Lock()
+        self._parent = os.getppid() if exit_with_parent else None
 
     # -- life cycle
+
+    def _watch_parent(self) -> None:
+        """Stop like on SIGINT when the process that started us is gone (a killed launcher
+        must not leave its nodes running a million-tick run on their own)."""
+        while not self._stop.wait(0.5):
+            if os.getppid() != self._parent:
+                log.warning("%s: the launcher (pid %d) is gone, stopping", self.node, self._parent)
+                self._stop.set()
+                self.inbox.put(("__stop__", None))
 
     def __enter__(self) -> Node:
         self.session = open_session(self.net, config_file=self.config_file)
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
+        if self._parent is not None:
+            threading.Thread(target=self._watch_parent, name="parent-watch", daemon=True).start()
         if self.role != "recorder":
             self._keep.append(
                 self.session.declare_subscriber(

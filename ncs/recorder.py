@@ -245,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
             run_id=keys.check_run_id(args.run_id),
             net=net_config(args),
             config_file=args.zenoh_config,
+            exit_with_parent=args.exit_with_parent,
         ) as node:
             return serve(
                 scenario=scenario,

@@ -94,6 +94,7 @@ def run_node(args: argparse.Namespace, *, role: str, serve_fn) -> int:
             run_id=keys.check_run_id(args.run_id),
             net=net_config(args),
             config_file=args.zenoh_config,
+            exit_with_parent=args.exit_with_parent,
         ) as node:
             try:
                 return serve_fn(scenario=scenario, run_id=args.run_id, loops=loops, node=node)

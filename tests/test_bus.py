@@ -408,3 +408,24 @@ def test_live_rerun_stream_from_the_recorder(tmp_path):
         assert rows[f"ncs/{rep.run_id}/loop/{name}/state/x"] == 30
         assert rows[f"ncs/{rep.run_id}/loop/{name}/reply/solve_time_ms"] == 10
     assert export_csv(rep.out) == simulate_csv(ROOT / "scenarios" / "round-robin.toml", 30)
+
+
+def test_a_killed_launcher_leaves_no_orphans_and_a_final_recording(tmp_path):
+    run_id = keys.new_run_id()
+    proc, out = _ncs_run(tmp_path, "--ticks", "1000000", "--run-id", run_id)
+    try:
+        _wait_for_ticks(out, proc)
+        proc.kill()  # SIGKILL: the launcher cannot clean up
+        proc.communicate(timeout=10)
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            left = subprocess.run(["pgrep", "-f", run_id], capture_output=True, text=True)
+            if not left.stdout.split():
+                break
+            time.sleep(0.2)
+        assert not left.stdout.split(), "nodes outlived their launcher"
+    finally:
+        subprocess.run(["pkill", "-9", "-f", run_id], capture_output=True)
+    rec = open_recording(out)  # the recorder stopped through its normal path
+    assert not rec.truncated
+    assert rec.metadata()["recorder"]["stop_reason"] in ("interrupted", "failed")
