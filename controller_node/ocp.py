@@ -20,19 +20,22 @@ solution solves OCP-2_h with the same terminal weight). ``tests/test_ocp.py``
 pins this choice.
 
 Solvers: ``sqpmethod`` with the ``qrqp`` QP solver (fast, warm-startable) is
-the default. A cold start first solves the problem without the contraction
-constraint (one QP step for a quadratic V), because SQP's line search from
-``u = 0`` of an open-loop unstable plant drives the multiplier of the badly
-violated contraction constraint to 1e10 and stalls. When SQP does not report
-success, the same problem is re-solved with IPOPT, whose infeasibility
-detection is reliable; only then is a solve declared infeasible.
+the default, with ``convexify_strategy = "eigen-clip"``: "regularize" turned
+the Newton steps on this problem into short gradient-like steps, so SQP hit
+its iteration limit (cold starts from ``u = 0`` of the open-loop unstable
+plant above all). With eigen-clip a feasible solve takes one or two SQP
+iterations, cold or warm. When SQP does not succeed, the same problem is
+re-solved with IPOPT, whose infeasibility detection is reliable; only then is
+a solve declared infeasible. ``bench/solvers.py`` measures all of this.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -69,18 +72,34 @@ _IPOPT_OPTS = {
 
 
 @dataclass(frozen=True, slots=True)
+class _Point:
+    u: np.ndarray
+    cost: float
+    slack: float
+    feasible: bool
+
+
+@dataclass(frozen=True)
 class OcpSolution:
-    """Result of one solve; shapes are fixed: ``u`` is (H, m), ``x`` is (H+1, n)."""
+    """Result of one solve; shapes are fixed: ``u`` is (H, m), ``x`` is (H+1, n).
+
+    ``x``, the predicted states, is computed on first use: the closed loop needs only
+    ``u``, and evaluating the trajectory was a third of a solve's time.
+    """
 
     u: np.ndarray
-    x: np.ndarray
-    cost: float
+    cost: float  # the OCP's objective, without the soft problem's penalty term
     status: SolveStatus
     iterations: int
     solve_time_ns: int
     slack: float  # bound - V(x_H); >= 0 when the contraction holds (inf for OCP-3)
     problem: str
     solver: str
+    trajectory: Callable[[np.ndarray], np.ndarray] = field(repr=False, compare=False)
+
+    @functools.cached_property
+    def x(self) -> np.ndarray:
+        return self.trajectory(self.u)
 
     @property
     def ok(self) -> bool:
@@ -119,6 +138,7 @@ class Ocp:
             raise SolverError(f"unknown solver {solver!r} (use 'sqp' or 'ipopt')")
         self.n, self.m, self.H = n, m, H
         self.contraction, self.soft = contraction, soft and contraction
+        self._penalty = penalty
         self.problem = name or (f"OCP-2_{H}" if contraction else "OCP-3")
         self.solver_name = solver
         inf = math.inf
@@ -164,9 +184,6 @@ class Ocp:
         self._lbw, self._ubw = np.concatenate(lbw), np.concatenate(ubw)
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
-        self._ubg_relaxed = self._ubg.copy()
-        if self.contraction:
-            self._ubg_relaxed[-1] = inf
         nlp = {
             "x": ca.vertcat(*w),
             "p": p,
@@ -189,76 +206,82 @@ class Ocp:
     def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
         """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
 
-        ``warm``: an initial guess for ``u`` (H, m) or None for a cold start.
+        ``warm``: an initial guess for ``u`` (H, m) or None for a cold start (u = 0).
         """
         p = np.concatenate([np.asarray(xi, float).reshape(-1), [bound, float(t)]])
         t_start = time.perf_counter_ns()
-        iters = 0
         w0 = self._initial(warm)
-        used = "sqp"
+        used, iters, ev = "sqp", 0, None
         if self._sqp is not None:
-            if warm is None and self.contraction:
-                r = self._sqp(
-                    x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg_relaxed
-                )
-                iters += int(self._sqp.stats().get("iter_count", 0))
-                w0 = r["x"]
             r = self._sqp(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
             st = self._sqp.stats()
-            iters += int(st.get("iter_count", 0))
-            # SQP often stalls *at* the optimum short of tol_du ("search direction too small");
-            # such a point is accepted only if it passes the primal feasibility check below.
-            success = bool(st["success"]) or st["return_status"] == _STALLED
+            iters = int(st.get("iter_count", 0))
+            ev = self._evaluate(r, p, bound)
+            # SQP may stall *at* the optimum short of tol_du ("search direction too small"):
+            # such a point is accepted only if it passes the primal feasibility check.
+            success = (bool(st["success"]) or st["return_status"] == _STALLED) and ev.feasible
         else:
-            success = False
-        if success and not self._point_ok(r, p, bound):
             success = False
         if not success:
             used = "ipopt" if self._sqp is None else "sqp+ipopt"
             r = self._ipopt(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
             st = self._ipopt.stats()
             iters += int(st.get("iter_count", 0))
+            ev = self._evaluate(r, p, bound)
             # IPOPT too may stop at the optimum short of its tolerance: same rule as for SQP
-            success = bool(st["success"]) or (
-                st["return_status"] in _IPOPT_STALLED and self._point_ok(r, p, bound)
-            )
+            success = bool(st["success"]) or (st["return_status"] in _IPOPT_STALLED and ev.feasible)
         elapsed = time.perf_counter_ns() - t_start
-        wopt = np.asarray(r["x"], float).reshape(-1)
-        # interior-point solvers may leave bounds by their relaxation (1e-8): clip to the box
-        nu = self.m * self.H
-        u = np.clip(wopt[:nu], self._lbw[:nu], self._ubw[:nu]).reshape(self.H, self.m)
-        x, vH, cost = self._traj(u.reshape(-1), p)
-        x = np.asarray(x, float)
-        vH = float(vH)
-        slack = bound - vH if self.contraction else math.inf
-        feasible = self._feasible(x, u, slack, bound)
-        if success and feasible:
-            status = (
-                SolveStatus.INFEASIBLE_SOFT
-                if self.soft and slack < -FEAS_TOL
-                else (SolveStatus.OPTIMAL)
-            )
-        elif self.soft and np.isfinite(u).all() and self._feasible(x, u, math.inf, bound):
+        contracted = not self.contraction or ev.slack >= -self._tol(bound)
+        if success and ev.feasible:
+            ok = contracted or not self.soft
+            status = SolveStatus.OPTIMAL if ok else SolveStatus.INFEASIBLE_SOFT
+        elif self.soft and ev.feasible:
             status = SolveStatus.INFEASIBLE_SOFT
         else:
             status = SolveStatus.INFEASIBLE_TAIL if self.contraction else SolveStatus.SOLVER_FAILED
         return OcpSolution(
-            u=u,
-            x=x,
-            cost=float(cost),
+            u=ev.u,
+            cost=ev.cost,
             status=status,
             iterations=iters,
             solve_time_ns=elapsed,
-            slack=slack,
+            slack=ev.slack,
             problem=self.problem,
             solver=used,
+            trajectory=self._states(p),
         )
 
-    def _point_ok(self, r, p: np.ndarray, bound: float) -> bool:
-        u = np.asarray(r["x"], float).reshape(-1)[: self.m * self.H].reshape(self.H, self.m)
-        x, vH, _ = self._traj(u.reshape(-1), p)
-        slack = bound - float(vH) if self.contraction and not self.soft else math.inf
-        return self._feasible(np.asarray(x, float), u, slack, bound)
+    def _evaluate(self, r, p: np.ndarray, bound: float) -> _Point:
+        """The solver's point, judged from the NLP's own outputs (no re-simulation).
+
+        Inputs are clipped to their box (interior-point solvers may leave it by their
+        bound relaxation, 1e-8); ``g`` holds the predicted states (when boxed) and
+        ``V(x_H) - bound [- s]``. For the soft problem ``feasible`` ignores the contraction.
+        """
+        nu = self.m * self.H
+        w = np.asarray(r["x"], float).reshape(-1)
+        g = np.asarray(r["g"], float).reshape(-1)
+        u = np.clip(w[:nu], self._lbw[:nu], self._ubw[:nu]).reshape(self.H, self.m)
+        cost = float(r["f"])
+        s = w[nu] if self.soft else 0.0
+        cost -= self._penalty * s
+        slack = -(g[-1] + s) if self.contraction else math.inf
+        feasible = bool(np.isfinite(w).all() and np.isfinite(g).all())
+        if feasible and self.contraction and not self.soft:
+            feasible = slack >= -self._tol(bound)
+        if feasible and self.state_bounds:
+            xs = g[: self.n * self.H]
+            lo, hi = self._lbg[: xs.size], self._ubg[: xs.size]
+            tol = FEAS_TOL * np.maximum(1.0, np.abs(xs))
+            feasible = bool(((xs >= lo - tol) & (xs <= hi + tol)).all())
+        return _Point(u=u, cost=cost, slack=slack, feasible=feasible)
+
+    def _states(self, p: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        return lambda u: np.asarray(self._traj(u.reshape(-1), p)[0], float)
+
+    @staticmethod
+    def _tol(bound: float) -> float:
+        return FEAS_TOL * max(1.0, abs(bound) if math.isfinite(bound) else 1.0)
 
     def _initial(self, warm) -> np.ndarray:
         w0 = np.zeros(self._n_w)
@@ -267,25 +290,6 @@ class Ocp:
             k = min(uw.size, self.m * self.H)
             w0[:k] = uw[:k]
         return np.clip(w0, self._lbw, self._ubw)
-
-    def _feasible(self, x: np.ndarray, u: np.ndarray, slack: float, bound: float) -> bool:
-        if not (np.isfinite(x).all() and np.isfinite(u).all()):
-            return False
-        tol = FEAS_TOL * max(1.0, abs(bound) if math.isfinite(bound) else 1.0)
-        if self.contraction and slack < -tol:
-            return False
-        lo = self._lbw[: u.size].reshape(u.shape)
-        hi = self._ubw[: u.size].reshape(u.shape)
-        box_tol = FEAS_TOL * np.maximum(1.0, np.abs(u))
-        return bool(((u >= lo - box_tol) & (u <= hi + box_tol)).all()) and (
-            not self.state_bounds or self._states_ok(x)
-        )
-
-    def _states_ok(self, x: np.ndarray) -> bool:
-        lo = self._lbg[: self.n * self.H].reshape(self.H, self.n)
-        hi = self._ubg[: self.n * self.H].reshape(self.H, self.n)
-        tol = FEAS_TOL * np.maximum(1.0, np.abs(x[1:]))
-        return bool(((x[1:] >= lo - tol) & (x[1:] <= hi + tol)).all())
 
 
 def _is_sx(f: ca.Function) -> bool:
