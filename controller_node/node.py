@@ -13,8 +13,7 @@ import time
 
 from controller_node.core import ControllerLoop
 from ncs.net import add_network_flags
-from ncs.node import Node, Stop
-from plant_node.node import IDLE_TIMEOUT_S, run_node
+from ncs.node import IDLE_TIMEOUT_S, Node, Stop, node_main
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import NcsError
@@ -64,7 +63,12 @@ def main(argv: list[str] | None = None) -> int:
     add_network_flags(p)
     p.add_argument("--solver", choices=("sqp", "ipopt"), default="sqp")
     args = p.parse_args(argv)
-    return run_node(args, role="controller", serve_fn=lambda **kw: serve(**kw, solver=args.solver))
+    return node_main(
+        args,
+        role="controller",
+        hosts_loops=True,
+        serve=lambda **kw: serve(run_id=args.run_id, solver=args.solver, **kw),
+    )
 
 
 def entry() -> None:

@@ -19,12 +19,12 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from ncs.net import add_network_flags, net_config
-from ncs.node import Node, Stop
+from ncs.net import add_network_flags
+from ncs.node import Node, Stop, node_main
 from ncs.recording import open_writer, run_metadata
 from schemas import keys
 from schemas import scenario as sc
-from schemas.errors import NcsError, ProtocolError, RunError
+from schemas.errors import ProtocolError, RunError
 from schemas.messages import NodeState, NodeStatus, RunStop, decode
 
 log = logging.getLogger(__name__)
@@ -70,8 +70,9 @@ class Recorder:
                 self.invalid += 1
                 n = self.invalid
             if n <= 10 or n % 1000 == 0:  # a flood of garbage must not flood the log
-                log.error("protocol error #%d on %s: %s (kept raw on %s/_invalid)", n, key, exc,
-                          key)
+                log.error(
+                    "protocol error #%d on %s: %s (kept raw on %s/_invalid)", n, key, exc, key
+                )
             self.writer.write(key + "/_invalid", "", data, log_time_ns=now)
             return
         self.writer.write(
@@ -236,29 +237,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--clock", choices=("lockstep", "realtime"))
     p.add_argument("--rerun", metavar="URL|spawn", help="also stream to a Rerun viewer")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s recorder: %(message)s")
-    try:
-        scenario = sc.load(args.scenario)
-        with Node(
-            role="recorder",
-            name="",
-            run_id=keys.check_run_id(args.run_id),
-            net=net_config(args),
-            config_file=args.zenoh_config,
-            exit_with_parent=args.exit_with_parent,
-        ) as node:
-            return serve(
-                scenario=scenario,
-                run_id=args.run_id,
-                node=node,
-                out=args.out,
-                mode=args.clock or scenario.run.mode,
-                ticks=args.ticks or scenario.run.ticks,
-                rerun=args.rerun,
-            )
-    except NcsError as exc:
-        print(f"ncs-recorder: {exc}", file=sys.stderr)
-        return 2 if exc.__class__.__name__ == "ConfigError" else 1
+    return node_main(
+        args,
+        role="recorder",
+        serve=lambda *, scenario, node, loops: serve(
+            scenario=scenario,
+            run_id=args.run_id,
+            node=node,
+            out=args.out,
+            mode=args.clock or scenario.run.mode,
+            ticks=args.ticks or scenario.run.ticks,
+            rerun=args.rerun,
+        ),
+    )
 
 
 def entry() -> None:

@@ -11,8 +11,8 @@ import argparse
 import logging
 import time
 
-from ncs.net import add_network_flags, net_config, parse_loops
-from ncs.node import Node, Stop
+from ncs.net import add_network_flags
+from ncs.node import IDLE_TIMEOUT_S, Node, Stop, node_main
 from plant_node.core import PlantLoop
 from schemas import keys
 from schemas import scenario as sc
@@ -20,8 +20,6 @@ from schemas.errors import NcsError
 from schemas.messages import Apply, NodeState, RunStop, Tick
 
 log = logging.getLogger(__name__)
-
-IDLE_TIMEOUT_S = 120.0  # no tick for this long: the scheduler is gone
 
 
 def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -> int:
@@ -72,38 +70,12 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="ncs-plant", description=__doc__.splitlines()[0])
     add_network_flags(p)
     args = p.parse_args(argv)
-    return run_node(args, role="plant", serve_fn=serve)
-
-
-def run_node(args: argparse.Namespace, *, role: str, serve_fn) -> int:
-    """Shared ``main`` of plant and controller processes: load, open, serve, report."""
-    import sys
-
-    logging.basicConfig(level=logging.INFO, format=f"%(levelname)s {role}: %(message)s")
-    try:
-        scenario = sc.load(args.scenario)
-        loops = parse_loops(args.loops, [lp.name for lp in scenario.loops])
-        name = (
-            loops[0]
-            if len(loops) == 1
-            else "group-" + "-".join(str(scenario.loop(n).index) for n in loops)[:60]
-        )
-        with Node(
-            role=role,
-            name=name,
-            run_id=keys.check_run_id(args.run_id),
-            net=net_config(args),
-            config_file=args.zenoh_config,
-            exit_with_parent=args.exit_with_parent,
-        ) as node:
-            try:
-                return serve_fn(scenario=scenario, run_id=args.run_id, loops=loops, node=node)
-            except Exception as exc:
-                node.status(NodeState.FAILED, f"{type(exc).__name__}: {exc}")
-                raise
-    except NcsError as exc:
-        print(f"ncs-{role}: {exc}", file=sys.stderr)
-        return 2 if exc.__class__.__name__ == "ConfigError" else 1
+    return node_main(
+        args,
+        role="plant",
+        hosts_loops=True,
+        serve=lambda **kw: serve(run_id=args.run_id, **kw),
+    )
 
 
 def entry() -> None:

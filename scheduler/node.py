@@ -26,12 +26,12 @@ import logging
 import time
 from dataclasses import dataclass
 
-from ncs.net import add_network_flags, net_config
-from ncs.node import READY_PREFIX, Node, Stop, run_nodes
+from ncs.net import add_network_flags
+from ncs.node import READY_PREFIX, Node, Stop, node_main, run_nodes
 from scheduler.core import ChannelCore, event
 from schemas import keys
 from schemas import scenario as sc
-from schemas.errors import NcsError, RunError
+from schemas.errors import RunError
 from schemas.messages import (
     ChannelEventKind,
     ControllerReply,
@@ -324,7 +324,6 @@ def serve(
 
 
 def main(argv: list[str] | None = None) -> int:
-    import sys
 
     p = argparse.ArgumentParser(prog="ncs-scheduler", description=__doc__.splitlines()[0])
     add_network_flags(p)
@@ -351,39 +350,25 @@ def main(argv: list[str] | None = None) -> int:
         help="lockstep: a missing reply or state is an error after this long",
     )
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s scheduler: %(message)s")
-    try:
-        scenario = sc.load(args.scenario)
+
+    def work(*, scenario: sc.Scenario, node: Node, loops: list[str]) -> int:
         mode = args.clock or scenario.run.mode
         period = args.tick_period or scenario.run.tick_period_s
         clock = Clock(
             period_ns=int(period * 1e9) if mode == "realtime" else 0,
             deadline_fraction=args.deadline_fraction,
         )
-        with Node(
-            role="scheduler",
-            name="",
-            run_id=keys.check_run_id(args.run_id),
-            net=net_config(args),
-            config_file=args.zenoh_config,
-            exit_with_parent=args.exit_with_parent,
-        ) as node:
-            try:
-                return serve(
-                    scenario=scenario,
-                    run_id=args.run_id,
-                    node=node,
-                    ticks=args.ticks or scenario.run.ticks,
-                    clock=clock,
-                    ready_timeout_s=args.ready_timeout,
-                    reply_timeout_s=args.reply_timeout,
-                )
-            except Stop:
-                node.status(NodeState.FAILED, "interrupted before the run started")
-                return 130
-    except NcsError as exc:
-        print(f"ncs-scheduler: {exc}", file=sys.stderr)
-        return 2 if exc.__class__.__name__ == "ConfigError" else 1
+        return serve(
+            scenario=scenario,
+            run_id=args.run_id,
+            node=node,
+            ticks=args.ticks or scenario.run.ticks,
+            clock=clock,
+            ready_timeout_s=args.ready_timeout,
+            reply_timeout_s=args.reply_timeout,
+        )
+
+    return node_main(args, role="scheduler", serve=work)
 
 
 def entry() -> None:
