@@ -164,7 +164,9 @@ def serve(
                 if msg.state in (NodeState.DONE, NodeState.FAILED):
                     finals[msg.node] = msg
         # the run is over: collect final statuses, then compare counts (short grace period)
-        grace = INTERRUPTED_GRACE_S if interrupted else FINAL_STATUS_TIMEOUT_S
+        # after a failed or interrupted run a node may be dead and never report: wait less
+        completed = stop is not None and stop.reason == "completed"
+        grace = FINAL_STATUS_TIMEOUT_S if completed else INTERRUPTED_GRACE_S
         deadline = time.monotonic() + grace
         while time.monotonic() < deadline:
             pending = started - set(finals) - {"recorder"}
@@ -177,7 +179,9 @@ def serve(
                 break
             try:
                 item = node.next(0.05)
-            except Stop:
+            except Stop:  # asked to stop while waiting: finish the file now
+                deadline = min(deadline, time.monotonic() + 0.5)
+                time.sleep(0.01)
                 continue
             if (
                 item

@@ -69,11 +69,7 @@ class PlantLoop:
                 )
         u, source = self.buffer.input_at(t)
         seq = self.buffer.seq
-        if (
-            source is InputSource.BUFFER
-            and fresh
-            and seq.t_sent == max(d.t_sent for d in deliveries)
-        ):
+        if source is InputSource.BUFFER and fresh:  # the buffer holds a sequence of this tick
             source = InputSource.NEW_SEQUENCE
         if source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD):
             events.append(
@@ -101,12 +97,4 @@ class PlantLoop:
         return state, events
 
     def _event(self, t: int, stamp_ns: int, kind: ChannelEventKind, detail: str) -> ChannelEvent:
-        return ChannelEvent(
-            t=t,
-            stamp_ns=stamp_ns,
-            loop=self.loop.index,
-            kind=kind,
-            delay_ticks=0,
-            lateness_ns=0,
-            detail=detail,
-        )
+        return ChannelEvent(t=t, stamp_ns=stamp_ns, loop=self.loop.index, kind=kind, detail=detail)
