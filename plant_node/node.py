@@ -34,6 +34,7 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -
     node.join(scenario, [f"plant/{lp.name}" for lp in hosted])
     node.status(NodeState.READY, f"loops={','.join(loops)}")
     applied = -1
+    early: list[Tick] = []  # ticks waiting for the Apply of the tick before them
     try:
         while True:
             item = node.next(IDLE_TIMEOUT_S)
@@ -43,9 +44,9 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -
                 )
             _, msg = item
             if isinstance(msg, Tick):
-                for i in msg.granted:
-                    if i in plants:
-                        node.publish(k_meas[i], plants[i].measurement(msg.t, time.time_ns()))
+                # x(t) exists once u(t-1) is applied: a Tick that overtook the Apply of the
+                # tick before waits for it
+                early.append(msg)
             elif isinstance(msg, Apply):
                 if msg.t <= applied:
                     continue
@@ -58,7 +59,12 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -
                     node.publish(k_state[i], state)
                     for ev in evs:
                         node.publish(k_event, ev)
-            elif isinstance(msg, RunStop):
+            while early and early[0].t <= applied + 1:
+                tick = early.pop(0)
+                for i in tick.granted:
+                    if i in plants:
+                        node.publish(k_meas[i], plants[i].measurement(tick.t, time.time_ns()))
+            if isinstance(msg, RunStop):
                 node.status(NodeState.DONE, f"stopped at t={applied}: {msg.reason}")
                 return 0
     except Stop:

@@ -113,6 +113,7 @@ class SchedulerRun:
         self.misses = 0
         self.late: list[ControllerReply] = []  # replies after their deadline, sent next tick
         self.overdue: set[tuple[int, int]] = set()  # (loop, t) whose reply missed its deadline
+        self.states: dict[int, set[int]] = {}  # tick -> loops whose PlantState arrived
         node.subscribe(keys.every_loop(run_id, "reply"), ControllerReply)
         node.subscribe(keys.every_loop(run_id, "state"), PlantState)
         node.watch_liveliness(keys.every_liveliness(run_id))
@@ -203,15 +204,21 @@ class SchedulerRun:
                     if msg.t == t:
                         waiting.discard(msg.loop)
                     self._late_reply(msg)
+            elif isinstance(msg, PlantState):
+                self._state(msg)
         return replies
 
-    def collect_states(self) -> None:
-        t, L, states = self.t, len(self.names), set()
+    def _state(self, msg: PlantState) -> None:
+        self.states.setdefault(msg.t, set()).add(msg.loop)
+
+    def collect_states(self, t: int) -> None:
+        """Wait for every loop's PlantState of tick ``t`` (some may have come already)."""
+        L = len(self.names)
         limit = self._limit_ns(self.clock.state_deadline_ns(t))
-        while len(states) < L:
+        while len(self.states.get(t, ())) < L:
             item = self._next(limit)
             if item is None:
-                missing = [i for i in range(L) if i not in states]
+                missing = [i for i in range(L) if i not in self.states.get(t, ())]
                 if not self.clock.realtime:
                     raise RunError(
                         f"no state from plant/{self.names[missing[0]]} for t={t} "
@@ -224,14 +231,20 @@ class SchedulerRun:
                         ChannelEventKind.DEADLINE_MISS,
                         f"plant of loop {i} did not report t={t} within the tick",
                     )
-                return
+                break
             msg = item[1]
-            if isinstance(msg, PlantState) and msg.t == t:
-                states.add(msg.loop)
+            if isinstance(msg, PlantState):
+                self._state(msg)
             elif isinstance(msg, ControllerReply):
                 self._late_reply(msg)
+        self.states.pop(t, None)
 
     def tick(self, t: int) -> None:
+        """One tick. In lockstep the states of ``t - 1`` are collected only after the
+        replies of ``t``: a plant applies ``t - 1`` before it measures ``t`` (the Apply
+        arrives first, and plant nodes wait for it), so waiting for them before the next
+        Tick only cost a network round trip per tick. In real time every tick is closed
+        before the next starts, so that a late plant is a miss of its own tick."""
         self.t = t
         if self.clock.realtime:
             self.clock.wait_until(self.clock.tick_start_ns(t))
@@ -245,8 +258,11 @@ class SchedulerRun:
         replies = self.collect_replies(tick.granted)
         for i in sorted(replies):
             self._submit(replies[i])
+        if not self.clock.realtime and t > 0:
+            self.collect_states(t - 1)
         self.node.publish(self.k_apply, self.channel.apply(t, time.time_ns()))
-        self.collect_states()
+        if self.clock.realtime:
+            self.collect_states(t)
 
     def _submit(self, reply: ControllerReply) -> None:
         for ev in self.channel.submit(reply, self.t, time.time_ns()):
@@ -277,6 +293,8 @@ class SchedulerRun:
         try:
             for t in range(self.ticks):
                 self.tick(t)
+            if not clock.realtime:
+                self.collect_states(self.ticks - 1)
         except Stop:
             reason, detail = "interrupted", f"stopped by signal at t={self.t}"
         except RunError as exc:
