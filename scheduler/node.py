@@ -2,7 +2,9 @@
 
 Per tick: publish ``Tick`` (the slot's grants), collect the controllers'
 replies to the grants, pass them through the channel (drops, delays), publish
-``Apply`` with the sequences due, then wait for every loop's ``PlantState``.
+``Apply`` with the sequences due, and make sure every loop's ``PlantState``
+arrives (in lockstep those of tick ``t`` are awaited during tick ``t + 1``, see
+``SchedulerRun.tick``).
 
 Clock modes (one ``Clock`` object):
 
