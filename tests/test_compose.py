@@ -28,6 +28,7 @@ from pathlib import Path
 from unittest import mock
 
 import pytest
+from busutil import export_csv, simulate_csv
 
 from ncs import launcher
 from ncs.net import NetConfig, free_port, net_config, parse_loops
@@ -335,36 +336,4 @@ def test_compose_commands_run_the_scenario_on_loopback(compose, tmp_path) -> Non
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.pid, signal.SIGKILL)
                 p.wait(timeout=10)
-    assert export_csv(out, tmp_path / "export.csv") == simulate_csv(
-        ROOT / "scenarios" / "round-robin.toml", tmp_path / "simulate.csv"
-    )
-
-
-def export_csv(recording: Path, dest: Path) -> bytes:
-    """``ncs export RECORDING --csv DEST``, in this process; the bytes written."""
-    from ncs.export import cmd_export
-
-    assert cmd_export(argparse.Namespace(recording=recording, csv=str(dest))) == 0
-    return dest.read_bytes()
-
-
-def simulate_csv(scenario_path: Path, dest: Path) -> bytes:
-    """``ncs simulate SCENARIO --csv DEST`` (the reference), in this process; the bytes."""
-    from ncs.cli import cmd_simulate
-
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert (
-            cmd_simulate(
-                argparse.Namespace(
-                    scenario=scenario_path,
-                    ticks=None,
-                    csv=str(dest),
-                    out=None,
-                    loops=None,
-                    solver="sqp",
-                    no_progress=True,
-                )
-            )
-            == 0
-        )
-    return dest.read_bytes()
+    assert export_csv(out) == simulate_csv(ROOT / "scenarios" / "round-robin.toml")

@@ -22,12 +22,10 @@ teardown, whatever happened.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import contextlib
 import ctypes
 import fcntl
-import io
 import os
 import random
 import re
@@ -43,6 +41,7 @@ import time
 from pathlib import Path
 
 import pytest
+from busutil import export_csv, simulate_csv
 
 from ncs import launcher
 from ncs.mcapio import open_recording
@@ -411,34 +410,6 @@ def run_in_lab(
     return out, procs
 
 
-def reference_csv(dest: Path) -> bytes:
-    from ncs.cli import cmd_simulate
-
-    with contextlib.redirect_stdout(io.StringIO()):
-        assert (
-            cmd_simulate(
-                argparse.Namespace(
-                    scenario=SCENARIO,
-                    ticks=None,
-                    csv=str(dest),
-                    out=None,
-                    loops=None,
-                    solver="sqp",
-                    no_progress=True,
-                )
-            )
-            == 0
-        )
-    return dest.read_bytes()
-
-
-def export_csv(recording: Path, dest: Path) -> bytes:
-    from ncs.export import cmd_export
-
-    assert cmd_export(argparse.Namespace(recording=recording, csv=str(dest))) == 0
-    return dest.read_bytes()
-
-
 # ----------------------------------------------------------------------------- tests
 
 
@@ -449,7 +420,7 @@ def test_lockstep_across_namespaces_equals_simulate(lab: Lab, tmp_path: Path) ->
     out, _ = run_in_lab(lab, tmp_path, run_id="netns-lockstep", mode="lockstep", tick_period=None)
     rec = open_recording(out)
     assert not rec.truncated
-    assert export_csv(out, tmp_path / "export.csv") == reference_csv(tmp_path / "sim.csv")
+    assert export_csv(out) == simulate_csv(SCENARIO)
 
 
 def test_realtime_with_delay_and_loss_records_deadline_misses(lab: Lab, tmp_path: Path) -> None:
