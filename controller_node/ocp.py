@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
+from plant_node.numeric import NumericFunction
 from schemas.errors import SolverError
 from schemas.messages import SolveStatus
 
@@ -191,16 +192,22 @@ class Ocp:
             "g": ca.vertcat(*g_con) if g_con else sym(0, 1),
         }
         tag = "".join(c if c.isalnum() else "_" for c in self.problem)
-        self._ipopt = ca.nlpsol(f"{tag}_ipopt", "ipopt", nlp, _IPOPT_OPTS)
+        # called through NumericFunction: CasADi's own argument conversion was ~140 us of
+        # a ~190 us SQP solve of the paper's OCP
+        self._ipopt = NumericFunction(ca.nlpsol(f"{tag}_ipopt", "ipopt", nlp, _IPOPT_OPTS))
         self._sqp = (
-            ca.nlpsol(f"{tag}_sqp", "sqpmethod", nlp, _SQP_OPTS) if solver == "sqp" else None
+            NumericFunction(ca.nlpsol(f"{tag}_sqp", "sqpmethod", nlp, _SQP_OPTS))
+            if solver == "sqp"
+            else None
         )
-        self._traj = ca.Function(
-            f"{tag}_traj",
-            [ca.vec(U), p],
-            [ca.horzcat(*xs).T, vH, traj_cost],
-            ["u", "p"],
-            ["x", "vH", "cost"],
+        self._traj = NumericFunction(
+            ca.Function(
+                f"{tag}_traj",
+                [ca.vec(U), p],
+                [ca.horzcat(*xs).T, vH, traj_cost],
+                ["u", "p"],
+                ["x", "vH", "cost"],
+            )
         )
 
     def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
@@ -213,7 +220,7 @@ class Ocp:
         w0 = self._initial(warm)
         used, iters, ev = "sqp", 0, None
         if self._sqp is not None:
-            r = self._sqp(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
+            r = self._sqp(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
             st = self._sqp.stats()
             iters = int(st.get("iter_count", 0))
             ev = self._evaluate(r, p, bound)
@@ -224,7 +231,7 @@ class Ocp:
             success = False
         if not success:
             used = "ipopt" if self._sqp is None else "sqp+ipopt"
-            r = self._ipopt(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
+            r = self._ipopt(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
             st = self._ipopt.stats()
             iters += int(st.get("iter_count", 0))
             ev = self._evaluate(r, p, bound)
@@ -262,7 +269,7 @@ class Ocp:
         w = np.asarray(r["x"], float).reshape(-1)
         g = np.asarray(r["g"], float).reshape(-1)
         u = np.clip(w[:nu], self._lbw[:nu], self._ubw[:nu]).reshape(self.H, self.m)
-        cost = float(r["f"])
+        cost = float(r["f"][0])
         s = w[nu] if self.soft else 0.0
         cost -= self._penalty * s
         slack = -(g[-1] + s) if self.contraction else math.inf
@@ -277,7 +284,9 @@ class Ocp:
         return _Point(u=u, cost=cost, slack=slack, feasible=feasible)
 
     def _states(self, p: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-        return lambda u: np.asarray(self._traj(u.reshape(-1), p)[0], float)
+        n, H = self.n, self.H
+        # the output is the (H+1, n) matrix of states, column-major
+        return lambda u: self._traj.first(u.reshape(-1), p).reshape((H + 1, n), order="F")
 
     @staticmethod
     def _tol(bound: float) -> float:

@@ -13,6 +13,7 @@ import numpy as np
 from controller_node.fsclf import make_V
 from plant_node.buffer import Offer, SequenceBuffer
 from plant_node.models import PlantSim, compile_model
+from plant_node.numeric import NumericFunction
 from schemas.messages import (
     ChannelEvent,
     ChannelEventKind,
@@ -37,7 +38,7 @@ class PlantLoop:
         self.loop = loop
         self.sim = PlantSim(compile_model(loop.plant), loop.x0, plant_rng(seed, loop.index))
         self.buffer = SequenceBuffer(loop.m, underrun=loop.underrun)
-        self.V = make_V(loop)
+        self.V = NumericFunction(make_V(loop))
 
     @property
     def x(self) -> np.ndarray:
@@ -88,7 +89,7 @@ class PlantLoop:
             stamp_ns=stamp_ns,
             x=tuple(float(v) for v in x),
             u=tuple(float(v) for v in u),
-            v=float(self.V(x)),
+            v=self.V.scalar(x),
             source=source,
             seq_t0=seq.t0 if from_buffer else -1,
             seq_status=seq.status if from_buffer else SolveStatus.UNSPECIFIED,

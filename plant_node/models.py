@@ -18,6 +18,7 @@ import casadi as ca
 import numpy as np
 
 from plant_node.expr_casadi import compile_vector, to_casadi
+from plant_node.numeric import NumericFunction
 from schemas.errors import ConfigError
 from schemas.expr import parse
 from schemas.scenario import ModelSpec
@@ -116,13 +117,15 @@ class PlantSim:
         self.model = model
         self.x = np.asarray(x0, dtype=float).copy()
         self.rng = rng
+        self._g = NumericFunction(model.g)
+        self._d = None if model.d is None else NumericFunction(model.d)
 
     def step(self, u: np.ndarray, t: int) -> np.ndarray:
         """Advance from ``x(t)`` under input ``u(t)``; returns and stores ``x(t+1)``."""
         m = self.model
-        x = np.asarray(m.g(self.x, u, float(t))).reshape(-1)
-        if m.d is not None:
-            x = x + np.asarray(m.d(float(t))).reshape(-1)
+        x = self._g.first(self.x, u, float(t))
+        if self._d is not None:
+            x = x + self._d.first(float(t))
         if m.noise_std is not None:
             x = x + self.rng.normal(0.0, 1.0, size=m.n) * m.noise_std
         self.x = x
