@@ -64,7 +64,7 @@ class Node:
         self.role, self.name, self.run_id = role, name, run_id
         self.node = f"{role}/{name}" if name else role
         self.net, self.config_file = net, config_file
-        self.inbox: queue.Queue = queue.Queue()
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.published: Counter[str] = Counter()
         self.protocol_errors = 0
         self.session = None
