@@ -43,17 +43,14 @@ class ChannelCore:
         return Tick(t=t, stamp_ns=stamp_ns, granted=tuple(granted), slot=slot), events
 
     def submit(self, reply: ControllerReply, t: int, stamp_ns: int) -> list[ChannelEvent]:
-        """A controller's reply to the grant of tick ``reply.t``, handled at tick ``t``."""
+        """A controller's reply to the grant of tick ``reply.t``, handled at tick ``t``.
+
+        A grant left unused makes no event: the reply (kind ``UNUSED_GRANT``) already says
+        so in the recording, and the event was one more message on the bus per loop and
+        tick for Algorithm 1 loops inside a block (recordings made before still hold them).
+        """
         if reply.kind == ReplyKind.UNUSED_GRANT:
-            return [
-                event(
-                    t,
-                    stamp_ns,
-                    reply.loop,
-                    ChannelEventKind.UNUSED_GRANT,
-                    f"loop {reply.loop} left its grant at t={reply.t} unused",
-                )
-            ]
+            return []
         seq = reply.sequence
         rng = np.random.default_rng([self.seed, IMPAIRMENT_STREAM, seq.loop, seq.t_sent])
         sp = self.spec

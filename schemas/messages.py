@@ -92,11 +92,12 @@ class ChannelEventKind(enum.IntEnum):
     DROP = 1
     DELAY = 2
     IDLE_SLOT = 3
-    UNUSED_GRANT = 4
+    UNUSED_GRANT = 4  # no longer emitted (the reply's kind says it); kept for old files
     BUFFER_UNDERRUN = 5
     DEADLINE_MISS = 6
     PROTOCOL_ERROR = 7
     STALE_SEQUENCE = 8  # older than the buffer, discarded
+    SKIPPED_MEASUREMENT = 9  # a controller behind real time answered a newer one instead
 
 
 class NodeState(enum.IntEnum):

@@ -139,8 +139,9 @@ def test_alg1_sends_one_sequence_per_block_and_leaves_other_grants_unused(paper)
     seqs = [r for r in replies if r.kind == ReplyKind.SEQUENCE]
     assert [r.t for r in seqs] == list(range(0, 60, M_REF))
     assert all(r.sequence.steps == M_REF and r.stats.problem == "OCP-1" for r in seqs)
-    unused = [e for e in paper.events if e.kind == ChannelEventKind.UNUSED_GRANT and e.loop == i]
-    assert len(unused) == 50
+    assert sum(r.kind == ReplyKind.UNUSED_GRANT for r in replies) == 50
+    # the reply says it; the channel no longer adds an event for each unused grant
+    assert not [e for e in paper.events if e.kind == ChannelEventKind.UNUSED_GRANT]
 
 
 # ------------------------------------------------------------------ under the perturbation
@@ -253,7 +254,7 @@ def test_round_robin_alg1_one_sequence_per_block_and_no_underrun():
     # t = i, i + 3, ...: every grant is at t_block + M, a block start; none inside a block
     assert scenario.channel.slots == ((0,), (1,), (2,))
     r = run(scenario)
-    assert not [e for e in r.events if e.kind == ChannelEventKind.UNUSED_GRANT]
+    assert not [rp for rps in r.replies.values() for rp in rps if rp.kind == ReplyKind.UNUSED_GRANT]
     for lp in scenario.loops:
         replies = r.replies[lp.index]
         assert [x.t for x in replies] == list(range(lp.index, 60, L))

@@ -322,7 +322,7 @@ def test_chunked_copy_reads_the_same(sim_run, chunked_run):
 
 
 def test_truncated_file_is_read_as_far_as_intact(chunked_run, tmp_path, capsys, caplog):
-    short = cut(chunked_run, tmp_path / "cut.mcap", 0.7)
+    short = cut(chunked_run, tmp_path / "cut.mcap", 0.5)  # inside the chunks, before the summary
     report = run_json(capsys, str(short))
     f = report["file"]
     assert f["truncated"] is True
