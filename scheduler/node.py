@@ -2,9 +2,8 @@
 
 Per tick: publish ``Tick`` (the slot's grants), collect the controllers'
 replies to the grants, pass them through the channel (drops, delays), publish
-``Apply`` with the sequences due, and make sure every loop's ``PlantState``
-arrives (in lockstep those of tick ``t`` are awaited during tick ``t + 1``, see
-``SchedulerRun.tick``).
+``Apply`` with the sequences due, and, in real time, make sure every loop's
+``PlantState`` arrives within the tick (see ``SchedulerRun.tick``).
 
 Clock modes (one ``Clock`` object):
 
@@ -117,7 +116,8 @@ class SchedulerRun:
         self.overdue: set[tuple[int, int]] = set()  # (loop, t) whose reply missed its deadline
         self.states: dict[int, set[int]] = {}  # tick -> loops whose PlantState arrived
         node.subscribe(keys.every_loop(run_id, "reply"), ControllerReply)
-        node.subscribe(keys.every_loop(run_id, "state"), PlantState)
+        if clock.realtime:  # in lockstep the replies pace the run (see tick)
+            node.subscribe(keys.every_loop(run_id, "state"), PlantState)
         node.watch_liveliness(keys.every_liveliness(run_id))
 
     # -- helpers
@@ -185,9 +185,11 @@ class SchedulerRun:
             item = self._next(limit)
             if item is None:
                 if not self.clock.realtime:
+                    name = self.names[min(waiting)]
                     raise RunError(
-                        f"no reply from controller/{self.names[min(waiting)]} to "
-                        f"the grant at t={t} within {self.reply_timeout_s:.0f} s"
+                        f"no reply from controller/{name} to the grant at t={t} within "
+                        f"{self.reply_timeout_s:.0f} s (nor, then, a measurement from "
+                        f"plant/{name})"
                     )
                 self.overdue |= {(i, t) for i in waiting}  # counted when (if) they arrive
                 break
@@ -214,18 +216,14 @@ class SchedulerRun:
         self.states.setdefault(msg.t, set()).add(msg.loop)
 
     def collect_states(self, t: int) -> None:
-        """Wait for every loop's PlantState of tick ``t`` (some may have come already)."""
+        """Real time: wait until the end of tick ``t`` for every loop's PlantState of it
+        (some may have come already); each one missing is a deadline miss."""
         L = len(self.names)
-        limit = self._limit_ns(self.clock.state_deadline_ns(t))
+        limit = self.clock.state_deadline_ns(t)
         while len(self.states.get(t, ())) < L:
             item = self._next(limit)
             if item is None:
                 missing = [i for i in range(L) if i not in self.states.get(t, ())]
-                if not self.clock.realtime:
-                    raise RunError(
-                        f"no state from plant/{self.names[missing[0]]} for t={t} "
-                        f"within {self.reply_timeout_s:.0f} s"
-                    )
                 self.misses += len(missing)
                 for i in missing:
                     self._event(
@@ -242,11 +240,15 @@ class SchedulerRun:
         self.states.pop(t, None)
 
     def tick(self, t: int) -> None:
-        """One tick. In lockstep the states of ``t - 1`` are collected only after the
-        replies of ``t``: a plant applies ``t - 1`` before it measures ``t`` (the Apply
-        arrives first, and plant nodes wait for it), so waiting for them before the next
-        Tick only cost a network round trip per tick. In real time every tick is closed
-        before the next starts, so that a late plant is a miss of its own tick."""
+        """One tick. In real time every tick is closed (every PlantState in) before the
+        next starts, so that a late plant is a miss of its own tick. In lockstep the
+        scheduler does not listen to PlantState at all: a plant node applies ``t - 1``
+        before it measures ``t`` (it holds a Tick until the Apply before it), so the
+        replies of ``t`` already prove that the granted plants are done with ``t - 1``;
+        a plant that is not granted may lag (its messages wait, in order, in its inbox),
+        and its final state still reaches the recorder before the plant's final count.
+        Waiting for the states cost a network hop per tick, then one message per loop
+        and tick that woke the scheduler while it waited for the replies."""
         self.t = t
         if self.clock.realtime:
             self.clock.wait_until(self.clock.tick_start_ns(t))
@@ -255,20 +257,17 @@ class SchedulerRun:
         for ev in evs:
             self.node.publish(self.k_event, ev)
         late, self.late = self.late, []
-        for r in late:
-            self._submit(r)
         replies = self.collect_replies(tick.granted)
+        events: list = []  # the channel's events go out after the Apply the plants wait for
+        for r in late:
+            events += self.channel.submit(r, t, time.time_ns())
         for i in sorted(replies):
-            self._submit(replies[i])
-        if not self.clock.realtime and t > 0:
-            self.collect_states(t - 1)
+            events += self.channel.submit(replies[i], t, time.time_ns())
         self.node.publish(self.k_apply, self.channel.apply(t, time.time_ns()))
+        for ev in events:
+            self.node.publish(self.k_event, ev)
         if self.clock.realtime:
             self.collect_states(t)
-
-    def _submit(self, reply: ControllerReply) -> None:
-        for ev in self.channel.submit(reply, self.t, time.time_ns()):
-            self.node.publish(self.k_event, ev)
 
     def run(self, ready_timeout_s: float) -> int:
         self.wait_ready(ready_timeout_s)
@@ -295,8 +294,6 @@ class SchedulerRun:
         try:
             for t in range(self.ticks):
                 self.tick(t)
-            if not clock.realtime:
-                self.collect_states(self.ticks - 1)
         except Stop:
             reason, detail = "interrupted", f"stopped by signal at t={self.t}"
         except RunError as exc:
