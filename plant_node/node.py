@@ -2,7 +2,9 @@
 
 On a ``Tick`` it sends the measurement of each granted loop it hosts; on the
 ``Apply`` of that tick it offers the delivered sequences to each loop's
-buffer, applies ``u(t)`` and publishes the ``PlantState``. Logic: plant_node.core.
+buffer, applies ``u(t)`` and publishes the ``PlantState`` (after the
+measurements of the next tick if that Tick is already in). Logic:
+plant_node.core.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from schemas.messages import Apply, NodeState, RunStop, Tick
 
 log = logging.getLogger(__name__)
 
+STOP_DRAIN_S = 5.0  # after RunStop: wait this long at most for the Apply messages before it
+
 
 def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -> int:
     hosted = [scenario.loop(n) for n in loops]
@@ -35,10 +39,33 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -
     node.status(NodeState.READY, f"loops={','.join(loops)}")
     applied = -1
     early: list[Tick] = []  # ticks waiting for the Apply of the tick before them
+    # states and events of the last Apply not sent yet: when the next Tick has already
+    # arrived (lockstep), its measurements go first, since the run waits for them
+    pending: list[tuple[str, object]] = []
+
+    def flush() -> None:
+        for key, out in pending:
+            node.publish(key, out)
+        pending.clear()
+
+    stop: RunStop | None = None
+    stop_by = 0.0
     try:
         while True:
-            item = node.next(IDLE_TIMEOUT_S)
+            wait = IDLE_TIMEOUT_S if stop is None else max(0.0, stop_by - time.monotonic())
+            item = node.next(0.0 if pending else wait)
             if item is None:
+                if pending:
+                    flush()
+                    continue
+                if stop is not None:  # an Apply before the RunStop never came
+                    log.warning(
+                        "%s: stopping at t=%d; the Apply of t=%d never arrived",
+                        node.node,
+                        applied,
+                        stop.ticks_done - 1,
+                    )
+                    break
                 raise NcsError(
                     f"{node.node}: no message from the scheduler for {IDLE_TIMEOUT_S:.0f} s"
                 )
@@ -50,24 +77,31 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -
             elif isinstance(msg, Apply):
                 if msg.t <= applied:
                     continue
+                flush()
                 applied = msg.t
                 by_loop: dict[int, list] = {}
                 for seq in msg.deliveries:
                     by_loop.setdefault(seq.loop, []).append(seq)
                 for i, plant in plants.items():
                     state, evs = plant.apply(msg.t, by_loop.get(i, ()), time.time_ns())
-                    node.publish(k_state[i], state)
-                    for ev in evs:
-                        node.publish(k_event, ev)
+                    pending.append((k_state[i], state))
+                    pending.extend((k_event, ev) for ev in evs)
+            elif isinstance(msg, RunStop):
+                # the RunStop may overtake the last Apply (other key, other route): apply
+                # every tick the run did before stopping, for at most STOP_DRAIN_S
+                stop, stop_by = msg, time.monotonic() + STOP_DRAIN_S
             while early and early[0].t <= applied + 1:
                 tick = early.pop(0)
                 for i in tick.granted:
                     if i in plants:
                         node.publish(k_meas[i], plants[i].measurement(tick.t, time.time_ns()))
-            if isinstance(msg, RunStop):
-                node.status(NodeState.DONE, f"stopped at t={applied}: {msg.reason}")
-                return 0
+            if stop is not None and applied >= stop.ticks_done - 1:
+                break
+        flush()
+        node.status(NodeState.DONE, f"stopped at t={applied}: {stop.reason}")
+        return 0
     except Stop:
+        flush()
         node.status(NodeState.DONE, f"interrupted after t={applied}")
         return 130
 
