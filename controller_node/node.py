@@ -1,8 +1,14 @@
 """The controller process: Algorithms 1-3 for one or more loops on the bus (spec §4, §5).
 
 Each measurement of a hosted loop gets exactly one reply: a time-stamped
-sequence with its solver statistics, or "grant unused". Logic:
-controller_node.core.
+sequence with its solver statistics, or "grant unused". Except when the
+controller is behind real time: of the measurements of a loop waiting in its
+inbox only the newest is answered, each older one becomes a
+``SKIPPED_MEASUREMENT`` channel event (its reply would miss its deadline
+anyway, and answering every one let a controller fall seconds behind, its
+plant running on fallbacks, states diverging and solves getting slower). In
+lockstep a loop's next measurement comes only after its reply, so nothing is
+ever skipped there. Logic: controller_node.core.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from ncs.node import IDLE_TIMEOUT_S, Node, Stop, node_main
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import NcsError
-from schemas.messages import Measurement, NodeState, RunStop
+from schemas.messages import ChannelEvent, ChannelEventKind, Measurement, NodeState, RunStop
 
 log = logging.getLogger(__name__)
 
@@ -33,29 +39,61 @@ def serve(
     node.subscribe(keys.run_stop(run_id), RunStop)
     node.join(scenario, [f"controller/{lp.name}" for lp in hosted])
     node.status(NodeState.READY, f"loops={','.join(loops)}")
-    handled = 0
+    handled = skipped = 0
+    k_event = keys.channel_event(run_id)
     try:
         while True:
             item = node.next(IDLE_TIMEOUT_S)
             if item is None:
                 raise NcsError(f"{node.node}: no message for {IDLE_TIMEOUT_S:.0f} s")
-            _, msg = item
-            if isinstance(msg, Measurement):
-                if msg.loop not in ctrls:
-                    node.protocol_error(
-                        keys.measurement(run_id, "?"),
-                        f"measurement for loop index {msg.loop} not hosted here",
+            batch = [item[1]]
+            while (more := node.next(0.0)) is not None:  # everything already waiting
+                batch.append(more[1])
+            newest = newest_per_loop(batch)
+            for msg in batch:
+                if isinstance(msg, Measurement):
+                    if msg.loop not in ctrls:
+                        node.protocol_error(
+                            keys.measurement(run_id, "?"),
+                            f"measurement for loop index {msg.loop} not hosted here",
+                        )
+                        continue
+                    if newest[msg.loop] is not msg:
+                        skipped += 1
+                        node.publish(k_event, skipped_event(msg, newest[msg.loop].t))
+                        continue
+                    reply = ctrls[msg.loop].on_measurement(msg, time.time_ns())
+                    node.publish(k_reply[msg.loop], reply)
+                    handled += 1
+                elif isinstance(msg, RunStop):
+                    node.status(
+                        NodeState.DONE,
+                        f"{handled} measurements handled, {skipped} skipped: {msg.reason}",
                     )
-                    continue
-                reply = ctrls[msg.loop].on_measurement(msg, time.time_ns())
-                node.publish(k_reply[msg.loop], reply)
-                handled += 1
-            elif isinstance(msg, RunStop):
-                node.status(NodeState.DONE, f"{handled} measurements handled: {msg.reason}")
-                return 0
+                    return 0
     except Stop:
         node.status(NodeState.DONE, f"interrupted after {handled} measurements")
         return 130
+
+
+def newest_per_loop(batch: list) -> dict[int, Measurement]:
+    """loop -> the measurement to answer among ``batch`` (messages in arrival order): the
+    one of the latest tick; every other measurement of that loop in it is skipped."""
+    newest: dict[int, Measurement] = {}
+    for m in batch:
+        if isinstance(m, Measurement) and (m.loop not in newest or m.t >= newest[m.loop].t):
+            newest[m.loop] = m
+    return newest
+
+
+def skipped_event(msg: Measurement, newer_t: int) -> ChannelEvent:
+    return ChannelEvent(
+        t=msg.t,
+        stamp_ns=time.time_ns(),
+        loop=msg.loop,
+        kind=ChannelEventKind.SKIPPED_MEASUREMENT,
+        detail=f"measurement of t={msg.t} skipped: the one of t={newer_t} was already waiting",
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

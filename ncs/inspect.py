@@ -58,6 +58,8 @@ key                                meaning
 ``.sequences_sent``                ControllerReply of kind ``SEQUENCE`` (= grants_used)
 ``.dropped``, ``.delayed``         ChannelEvent ``DROP`` / ``DELAY`` of the loop
 ``.stale_sequences``               ChannelEvent ``STALE_SEQUENCE`` of the loop
+``.skipped_measurements``          ChannelEvent ``SKIPPED_MEASUREMENT`` of the loop (real
+                                   time: the controller was behind and answered a newer one)
 ``.underruns``                     PlantState with source ``FALLBACK_ZERO`` or
                                    ``FALLBACK_HOLD`` (split in ``.fallback_zero``,
                                    ``.fallback_hold``)
@@ -696,6 +698,7 @@ def loop_summary(
         "dropped": kinds.get(int(ChannelEventKind.DROP), 0),
         "delayed": kinds.get(int(ChannelEventKind.DELAY), 0),
         "stale_sequences": kinds.get(int(ChannelEventKind.STALE_SEQUENCE), 0),
+        "skipped_measurements": kinds.get(int(ChannelEventKind.SKIPPED_MEASUREMENT), 0),
         "underruns": int(np.isin(st.source, _FALLBACKS).sum()),
         "fallback_zero": int(np.sum(st.source == InputSource.FALLBACK_ZERO)),
         "fallback_hold": int(np.sum(st.source == InputSource.FALLBACK_HOLD)),

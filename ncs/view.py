@@ -81,6 +81,7 @@ _EVENT_STYLE: dict[m.ChannelEventKind, tuple[str, tuple[int, int, int], float]] 
     m.ChannelEventKind.DEADLINE_MISS: ("asterisk", (0, 0, 0), 6.0),
     m.ChannelEventKind.PROTOCOL_ERROR: ("plus", (227, 119, 194), 6.0),
     m.ChannelEventKind.STALE_SEQUENCE: ("down", (140, 86, 75), 5.0),
+    m.ChannelEventKind.SKIPPED_MEASUREMENT: ("left", (188, 189, 34), 5.0),
 }
 _WARN_EVENTS = {
     m.ChannelEventKind.DROP,

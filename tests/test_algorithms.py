@@ -390,3 +390,23 @@ def test_certify_json_with_input_bounds_is_sampled(tmp_path):
     assert entry["smallest_M"] == 3  # bounds cannot make it smaller than the exact 3
     fractions = {int(k): v for k, v in entry["feasible_fraction"].items()}
     assert fractions[3] == 1.0 and fractions[1] < 1.0 and fractions[2] < 1.0
+
+
+# ------------------------------------------------------------------ controller node
+
+
+def test_a_controller_behind_answers_only_the_newest_measurement_of_each_loop():
+    from controller_node.node import newest_per_loop, skipped_event
+    from schemas.messages import Measurement, RunStop
+
+    def meas(loop: int, t: int) -> Measurement:
+        return Measurement(loop=loop, t=t, stamp_ns=0, x=(0.0,))
+
+    a0, b1, a3, b4, a6 = meas(0, 0), meas(1, 1), meas(0, 3), meas(1, 4), meas(0, 6)
+    stop = RunStop(stamp_ns=0, ticks_done=7, reason="completed", detail="")
+    newest = newest_per_loop([a0, b1, a3, stop, b4, a6])
+    assert newest == {0: a6, 1: b4} and newest[0] is a6
+    assert newest_per_loop([a3]) == {0: a3}  # alone in the inbox: answered (lockstep case)
+    ev = skipped_event(a0, 6)
+    assert ev.kind == ChannelEventKind.SKIPPED_MEASUREMENT and (ev.t, ev.loop) == (0, 0)
+    assert "t=6" in ev.detail
