@@ -1,5 +1,14 @@
 """The recorder process: every message under ``ncs/<run-id>/**`` into one MCAP file.
 
+The recorder's main thread does the recording itself: one FIFO subscriber on
+``ncs/<run-id>/**`` that it drains (no Zenoh callback thread to wake per
+message: that hand-off cost ~30 us of CPU per message, and the recorder
+receives every message of the run). The FIFO is bounded: a recorder that
+falls behind blocks Zenoh's delivery, so publishers (congestion control
+BLOCK) slow down instead of anything being lost. A helper thread wakes the
+main thread every 50 ms with a session-local message, so that timeouts and
+SIGINT/SIGTERM are seen while it waits.
+
 Valid messages go to a channel per key expression with the protobuf schema
 of their type; bytes that do not decode are kept too, raw, on
 ``<key>/_invalid`` (no schema), and counted as protocol errors. When the run
@@ -32,6 +41,8 @@ log = logging.getLogger(__name__)
 FINAL_STATUS_TIMEOUT_S = 10.0  # after RunStop: wait this long for the nodes' final counts
 INTERRUPTED_GRACE_S = 2.0  # after SIGINT/SIGTERM (the launcher kills after 10 s)
 FLUSH_EVERY_S = 1.0
+FIFO_CAPACITY = 65_536  # samples waiting for the main thread; then Zenoh blocks (see above)
+WAKE_PERIOD_S = 0.05
 
 
 class Recorder:
@@ -44,19 +55,19 @@ class Recorder:
         self.on_control = None  # callback for RunStop / NodeStatus
         self.live = None  # ncs.view.LiveLogger when streaming to Rerun
 
-    def on_sample(self, sample) -> None:
-        """Zenoh callback: an exception here would vanish in a Zenoh thread, so none escapes."""
+    def on_sample(self, sample, key: str | None = None) -> None:
+        """Record one Zenoh sample; no exception escapes (counted, logged, and then the
+        count check fails)."""
         try:
-            self._on_sample(sample)
+            self._on_sample(sample, str(sample.key_expr) if key is None else key)
         except Exception as exc:  # noqa: BLE001 - counted, logged, and fails the count check
             with self.lock:
                 self.errors += 1
             log.exception("recorder could not record a sample on %s: %s", sample.key_expr, exc)
 
-    def _on_sample(self, sample) -> None:
+    def _on_sample(self, sample, key: str) -> None:
         if self.writer.closed:  # the run is over and the file final: nothing more goes in
             return
-        key = str(sample.key_expr)
         data = sample.payload.to_bytes()
         now = time.time_ns()
         try:
@@ -88,6 +99,52 @@ class Recorder:
             self.live.on_message(key, msg, now)
         if isinstance(msg, NodeStatus | RunStop) and self.on_control is not None:
             self.on_control(key, msg)
+
+
+class SampleFifo:
+    """The recorder's receive path (see the module docstring): ``wait`` records every
+    sample that arrives and returns the next control item (RunStop, NodeStatus) the
+    recorder queued in ``node.inbox``, or None after ``timeout``; raises Stop when asked."""
+
+    def __init__(self, node: Node, rec: Recorder, run_id: str) -> None:
+        import zenoh
+
+        self.node, self.rec = node, rec
+        # not an ncs key (keys.parse rejects it), and it never leaves this session
+        self.wake_key = f"{keys.everything(run_id)[:-3]}/_local/recorder-wake"
+        self.sub = node.session.declare_subscriber(
+            keys.everything(run_id), zenoh.handlers.FifoChannel(FIFO_CAPACITY)
+        )
+        self._done = threading.Event()
+        self._local = zenoh.Locality.SESSION_LOCAL
+        self._waker = threading.Thread(target=self._wake, name="recorder-wake", daemon=True)
+        self._waker.start()
+
+    def _wake(self) -> None:
+        while not self._done.wait(WAKE_PERIOD_S):
+            try:
+                self.node.session.put(self.wake_key, b"", allowed_destination=self._local)
+            except Exception:  # noqa: BLE001 - the session is closing: nothing left to wake
+                return
+
+    def close(self) -> None:
+        self._done.set()
+        self._waker.join(timeout=1.0)
+
+    def _handle(self, sample) -> None:
+        key = str(sample.key_expr)
+        if key != self.wake_key:
+            self.rec.on_sample(sample, key)
+
+    def wait(self, timeout: float):
+        deadline = time.monotonic() + timeout
+        while True:
+            while (sample := self.sub.try_recv()) is not None:  # first, what is there
+                self._handle(sample)
+            item = self.node.next(0.0)  # raises Stop only once the FIFO is drained
+            if item is not None or time.monotonic() >= deadline:
+                return item
+            self._handle(self.sub.recv())  # a wake-up comes within WAKE_PERIOD_S
 
 
 def check_counts(recorded: Counter, finals: dict[str, NodeStatus]) -> list[str]:
@@ -136,8 +193,9 @@ def serve(
     if rerun:
         rec.live = live_logger(scenario, run_id, rerun)
     rec.on_control = lambda key, msg: node.inbox.put((key, msg))
+    fifo = None
     try:
-        node.session.declare_subscriber(keys.everything(run_id), rec.on_sample)
+        fifo = SampleFifo(node, rec, run_id)
         node.join(scenario)
         node.status(NodeState.READY, f"recording to {out}")
         started: set[str] = set()
@@ -147,7 +205,7 @@ def serve(
         last_flush = time.monotonic()
         while stop is None:
             try:
-                item = node.next(FLUSH_EVERY_S)
+                item = fifo.wait(FLUSH_EVERY_S)
             except Stop:
                 interrupted = True
                 break
@@ -178,7 +236,7 @@ def serve(
                 )
                 break
             try:
-                item = node.next(0.05)
+                item = fifo.wait(0.05)
             except Stop:  # asked to stop while waiting: finish the file now
                 deadline = min(deadline, time.monotonic() + 0.5)
                 time.sleep(0.01)
@@ -205,6 +263,8 @@ def serve(
             },
         )
     finally:
+        if fifo is not None:
+            fifo.close()
         writer.close()
         if rec.live is not None:
             rec.live.stream.flush()
