@@ -59,6 +59,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="RSS sampling period (default 1 s)",
     )
     p.add_argument("--out", type=Path, help="keep the recording here (default: a temp dir)")
+    p.add_argument(
+        "--group",
+        action="store_true",
+        help="all plants in one process and all controllers in another (ncs run --group)",
+    )
 
 
 def _loadavg() -> float:
@@ -176,8 +181,10 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
     causes: Counter[str] = Counter()
     by_loop: Counter[int] = Counter()
     late_ns = []
+    kinds: Counter[str] = Counter()
     for _tp, _s, _ns, data in rec.iter([keys.channel_event(run_id)], log_time_order=False):
         ev = decode(ChannelEvent, data)
+        kinds[ev.kind.name.lower()] += 1
         if ev.kind != ChannelEventKind.DEADLINE_MISS:
             continue
         by_loop[ev.loop] += 1
@@ -200,6 +207,7 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
         "deadline_misses": int(sum(causes.values())),
         "misses_by_cause": dict(causes),
         "misses_by_loop": {str(k): v for k, v in sorted(by_loop.items())},
+        "events": dict(sorted(kinds.items())),
         "tick_lateness": _pct(lateness),
         "late_reply_lateness": _pct(late_ns),
         "measurement_after_tick": _pct(since_tick["measurement"]),
@@ -266,6 +274,7 @@ def run(args: argparse.Namespace) -> dict:
             tick_period=args.tick_period,
             run_id=run_id,
             port=port,
+            group=args.group,
             timeout_s=args.ticks * args.tick_period * 3 + 120,
         )
     finally:
@@ -283,6 +292,7 @@ def run(args: argparse.Namespace) -> dict:
         "ticks": args.ticks,
         "tick_period_s": args.tick_period,
         "loops": len(scenario.loops),
+        "group": args.group,
         "returncode": rep.returncode,
         "message": rep.message[:2000],
         "wall_s": round(wall, 2),
@@ -312,8 +322,8 @@ def run(args: argparse.Namespace) -> dict:
 def report(res: dict) -> str:
     lines = [
         f"soak: {res['ticks']} ticks at {1 / res['tick_period_s']:.0f} Hz, {res['loops']} "
-        f"loops: exit {res['returncode']}, run {res['run_s']} s (start-up "
-        f"{res['startup_s']} s)"
+        f"loops{' (--group)' if res.get('group') else ''}: exit {res['returncode']}, "
+        f"run {res['run_s']} s (start-up {res['startup_s']} s)"
     ]
     lines.append(
         f"  load average (1 min) before/after: {res['loadavg_1min_before']} / "
@@ -327,6 +337,7 @@ def report(res: dict) -> str:
             f"({res['deadline_misses'] / max(1, res['ticks']):.2%} of ticks) "
             f"by cause {res['misses_by_cause']} by loop {res['misses_by_loop']}"
         )
+        lines.append(f"  channel events: {res.get('events', {})}")
         for name in (
             "tick_lateness",
             "late_reply_lateness",
