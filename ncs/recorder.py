@@ -41,7 +41,9 @@ log = logging.getLogger(__name__)
 FINAL_STATUS_TIMEOUT_S = 10.0  # after RunStop: wait this long for the nodes' final counts
 INTERRUPTED_GRACE_S = 2.0  # after SIGINT/SIGTERM (the launcher kills after 10 s)
 FLUSH_EVERY_S = 1.0
-FIFO_CAPACITY = 65_536  # samples waiting for the main thread; then Zenoh blocks (see above)
+FIFO_CAPACITY = 1024  # samples waiting for the main thread; then Zenoh blocks (see above)
+# (small: a waiting sample may pin its whole receive batch; at 65 536 the 1 kHz soak's
+# recorder peaked at 304 MiB)
 WAKE_PERIOD_S = 0.05
 
 
