@@ -115,6 +115,7 @@ class SchedulerRun:
         self.late: list[ControllerReply] = []  # replies after their deadline, sent next tick
         self.overdue: set[tuple[int, int]] = set()  # (loop, t) whose reply missed its deadline
         self.states: dict[int, set[int]] = {}  # tick -> loops whose PlantState arrived
+        self.closed = -1  # real time: the last tick whose states were collected
         node.subscribe(keys.every_loop(run_id, "reply"), ControllerReply)
         if clock.realtime:  # in lockstep the replies pace the run (see tick)
             node.subscribe(keys.every_loop(run_id, "state"), PlantState)
@@ -213,7 +214,8 @@ class SchedulerRun:
         return replies
 
     def _state(self, msg: PlantState) -> None:
-        self.states.setdefault(msg.t, set()).add(msg.loop)
+        if msg.t > self.closed:  # a state after its tick was closed is a miss already counted
+            self.states.setdefault(msg.t, set()).add(msg.loop)
 
     def collect_states(self, t: int) -> None:
         """Real time: wait until the end of tick ``t`` for every loop's PlantState of it
@@ -238,6 +240,7 @@ class SchedulerRun:
             elif isinstance(msg, ControllerReply):
                 self._late_reply(msg)
         self.states.pop(t, None)
+        self.closed = t
 
     def tick(self, t: int) -> None:
         """One tick. In real time every tick is closed (every PlantState in) before the
