@@ -45,6 +45,7 @@ FIFO_CAPACITY = 1024  # samples waiting for the main thread; then Zenoh blocks (
 # (small: a waiting sample may pin its whole receive batch; at 65 536 the 1 kHz soak's
 # recorder peaked at 304 MiB)
 WAKE_PERIOD_S = 0.05
+DRAIN_BATCH = 256
 
 
 class Recorder:
@@ -118,12 +119,17 @@ class SampleFifo:
             keys.everything(run_id), zenoh.handlers.FifoChannel(FIFO_CAPACITY)
         )
         self._done = threading.Event()
+        self._waiting = False  # the main thread is blocked in recv(): only then wake it
         self._local = zenoh.Locality.SESSION_LOCAL
         self._waker = threading.Thread(target=self._wake, name="recorder-wake", daemon=True)
         self._waker.start()
 
     def _wake(self) -> None:
+        # (waking only a waiting main thread: wake-ups must not fill the FIFO while nobody
+        # drains it, e.g. during the join, or Zenoh would block delivering real messages)
         while not self._done.wait(WAKE_PERIOD_S):
+            if not self._waiting:
+                continue
             try:
                 self.node.session.put(self.wake_key, b"", allowed_destination=self._local)
             except Exception:  # noqa: BLE001 - the session is closing: nothing left to wake
@@ -141,12 +147,23 @@ class SampleFifo:
     def wait(self, timeout: float):
         deadline = time.monotonic() + timeout
         while True:
-            while (sample := self.sub.try_recv()) is not None:  # first, what is there
+            more = False
+            for _ in range(DRAIN_BATCH):  # first, what is there (in bounded batches, so
+                sample = self.sub.try_recv()  # that a busy recorder still flushes on time)
+                if sample is None:
+                    break
                 self._handle(sample)
-            item = self.node.next(0.0)  # raises Stop only once the FIFO is drained
+            else:
+                more = True
+            item = self.node.next(0.0)  # raises Stop only after a drain
             if item is not None or time.monotonic() >= deadline:
                 return item
-            self._handle(self.sub.recv())  # a wake-up comes within WAKE_PERIOD_S
+            if more:
+                continue
+            self._waiting = True
+            sample = self.sub.recv()  # a wake-up comes within WAKE_PERIOD_S
+            self._waiting = False
+            self._handle(sample)
 
 
 def check_counts(recorded: Counter, finals: dict[str, NodeStatus]) -> list[str]:
