@@ -429,3 +429,23 @@ def test_a_killed_launcher_leaves_no_orphans_and_a_final_recording(tmp_path):
     rec = open_recording(out)  # the recorder stopped through its normal path
     assert not rec.truncated
     assert rec.metadata()["recorder"]["stop_reason"] in ("interrupted", "failed")
+
+
+def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path):
+    """At 10 kHz no controller keeps up: it answers the newest measurement waiting and logs
+    the older ones as SKIPPED_MEASUREMENT, never both for one tick, and nothing is lost."""
+    path = scenario_file(
+        tmp_path,
+        '[run]\nticks = 2000\nseed = 3\n[channel]\nschedule = "all"\n',
+        [{"name": "fast", "alg": 2, "M": 3}],
+    )
+    rep = run(path, tmp_path / "fast.mcap", mode="realtime", tick_period=0.0001)
+    assert open_recording(rep.out).metadata()["recorder"]["count_check"] == "ok"
+    events = [m for _, m in messages(rep.out, "/channel/event")]
+    skipped = {e.t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT}
+    replied = [m.t for _, m in messages(rep.out, "/loop/fast/reply")]
+    measured = {m.t for _, m in messages(rep.out, "/loop/fast/measurement")}
+    assert skipped, "the controller never fell behind at 10 kHz?"
+    assert not skipped & set(replied)
+    assert skipped | set(replied) <= measured
+    assert replied == sorted(replied) and len(set(replied)) == len(replied)
