@@ -449,3 +449,73 @@ def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path)
     assert not skipped & set(replied)
     assert skipped | set(replied) <= measured
     assert replied == sorted(replied) and len(set(replied)) == len(replied)
+
+
+def test_a_plant_applies_the_ticks_a_runstop_overtook(tmp_path):
+    """A RunStop can reach a plant before the last Apply (another key, maybe another route:
+    seen once as 3 of 360 states missing from an export while the count check passed). The
+    plant applies every tick the run did first. Here the test's own session stands in for
+    the other nodes and sends the RunStop before the last Apply on purpose."""
+    from ncs.node import READY_PREFIX, run_nodes
+    from schemas.messages import Apply, PlantState, RunStop, Tick, decode, encode
+
+    path = scenario_file(
+        tmp_path, '[run]\nticks = 3\n[channel]\nschedule = "all"\n', [{"name": "a"}]
+    )
+    scenario, run_id, port = sc.load(path), keys.new_run_id(), free_port()
+    states: list[PlantState] = []
+    finals: list[NodeStatus] = []
+    with open_session(NetConfig(listen=(f"tcp/127.0.0.1:{port}",))) as s:
+        subs = [
+            s.declare_subscriber(
+                keys.state(run_id, "a"),
+                lambda smp: states.append(decode(PlantState, smp.payload.to_bytes())),
+            ),
+            s.declare_subscriber(
+                keys.node_status(run_id, "plant/a"),
+                lambda smp: finals.append(decode(NodeStatus, smp.payload.to_bytes())),
+            ),
+        ]
+        others = sorted(run_nodes(scenario) - {"plant/a"})
+        tokens = [
+            s.liveliness().declare_token(keys.liveliness(run_id, p + n))
+            for n in others
+            for p in ("", READY_PREFIX)
+        ]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "plant_node", "--scenario", str(path), "--run-id", run_id,
+             "--connect", f"tcp/127.0.0.1:{port}"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        try:
+            ready = keys.liveliness(run_id, READY_PREFIX + "plant/a")
+            deadline = time.monotonic() + 30
+            while not list(s.liveliness().get(ready, timeout=1.0)):
+                assert time.monotonic() < deadline and proc.poll() is None, "plant not ready"
+                time.sleep(0.05)
+            time.sleep(0.2)  # the plant's subscriptions travel with its token; be generous
+            now = time.time_ns()
+            for msg in (
+                Tick(t=0, stamp_ns=now, granted=(0,)),
+                Apply(t=0, stamp_ns=now),
+                Tick(t=1, stamp_ns=now, granted=(0,)),
+                Apply(t=1, stamp_ns=now),
+                Tick(t=2, stamp_ns=now, granted=(0,)),
+                RunStop(stamp_ns=now, ticks_done=3, reason="completed", detail=""),
+            ):
+                key = {Tick: keys.tick, Apply: keys.apply, RunStop: keys.run_stop}[type(msg)]
+                s.put(key(run_id), encode(msg))
+            time.sleep(0.3)  # the RunStop is in; the last Apply comes late
+            assert proc.poll() is None, "the plant stopped before the last Apply"
+            s.put(keys.apply(run_id), encode(Apply(t=2, stamp_ns=time.time_ns())))
+            out, _ = proc.communicate(timeout=20)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 0, out
+        time.sleep(0.2)
+        for x in (*subs, *tokens):
+            x.undeclare()
+    assert [st.t for st in states] == [0, 1, 2]
+    done = [f for f in finals if f.state == NodeState.DONE]
+    assert done and done[-1].published[keys.state(run_id, "a")] == 3
