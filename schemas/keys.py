@@ -12,6 +12,10 @@ All keys live under ``ncs/<run_id>/``::
     ncs/<run>/alive/<node>                 liveliness token, no message
     ncs/<run>/run/start                    RunStart
     ncs/<run>/run/stop                     RunStop
+    ncs/<run>/batch/<kind>/<node>          Batch of several messages of one kind (measurement,
+                                           reply, state or event) that a node hosting several
+                                           loops publishes at once; never an MCAP topic: the
+                                           recorder records each entry on its own key
 
 The same strings are the MCAP channel topics and the Rerun entity paths. :data:`KIND_SCHEMA`
 is the one topic -> schema table; :func:`schema_for` reads it for a key.
@@ -47,6 +51,7 @@ KIND_SCHEMA: dict[str, type | None] = {
     "liveliness": None,
     "run_start": m.RunStart,
     "run_stop": m.RunStop,
+    "batch": m.Batch,
 }
 
 # (kind, fixed tail) for keys ncs/<run>/<a>/<b> without a variable part
@@ -58,6 +63,13 @@ _FIXED: dict[tuple[str, str], str] = {
     ("run", "stop"): "run_stop",
 }
 _LOOP_KINDS = ("measurement", "reply", "state")
+# batch kind -> the kind (of KIND_SCHEMA) every entry of such a batch must have
+BATCH_KINDS: dict[str, str] = {
+    "measurement": "measurement",
+    "reply": "reply",
+    "state": "state",
+    "event": "channel_event",
+}
 
 
 def _valid(name: object) -> bool:
@@ -150,6 +162,29 @@ def run_stop(run_id: str) -> str:
     return f"{_run(run_id)}/run/stop"
 
 
+def batch(run_id: str, kind: str, node: str) -> str:
+    """``ncs/<run>/batch/<kind>/<node>``: a Batch of ``kind`` entries from ``node``."""
+    if kind not in BATCH_KINDS:
+        raise ConfigError(f"batch kind {kind!r} is not one of {', '.join(BATCH_KINDS)}")
+    return f"{_run(run_id)}/batch/{kind}/{check_node_name(node)}"
+
+
+def every_batch(run_id: str, kind: str) -> str:
+    """``ncs/<run>/batch/<kind>/**``: the batches of ``kind`` from every node."""
+    if kind not in BATCH_KINDS:
+        raise ConfigError(f"batch kind {kind!r} is not one of {', '.join(BATCH_KINDS)}")
+    return f"{_run(run_id)}/batch/{kind}/**"
+
+
+def batch_kind_of(key: str) -> str | None:
+    """The batch kind a message on ``key`` would travel in (None: never batched)."""
+    kind = parse(key)[1]
+    for bk, k in BATCH_KINDS.items():
+        if k == kind:
+            return bk
+    return None
+
+
 def everything(run_id: str) -> str:
     """``ncs/<run>/**``: every key of the run (what a recorder subscribes to)."""
     return f"{_run(run_id)}/**"
@@ -185,6 +220,13 @@ def parse(key: str) -> tuple[str, str, str | None]:
             return run_id, kind, None
         if len(rest) == 3 and rest[0] == "loop" and rest[2] in _LOOP_KINDS and _valid(rest[1]):
             return run_id, rest[2], rest[1]
+        if (
+            len(rest) >= 3
+            and rest[0] == "batch"
+            and rest[1] in BATCH_KINDS
+            and _valid_node(node := "/".join(rest[2:]))
+        ):
+            return run_id, "batch", node
         if rest[0] in ("node", "alive") and _valid_node(node := "/".join(rest[1:])):
             return run_id, "node_status" if rest[0] == "node" else "liveliness", node
     raise ProtocolError(f"{key!r} is not an ncs key expression")
@@ -205,13 +247,17 @@ def new_run_id() -> str:
 
 
 __all__ = [
+    "BATCH_KINDS",
     "KIND_SCHEMA",
     "ROOT",
     "apply",
+    "batch",
+    "batch_kind_of",
     "channel_event",
     "check_loop_name",
     "check_node_name",
     "check_run_id",
+    "every_batch",
     "every_liveliness",
     "every_loop",
     "every_node",

@@ -400,6 +400,29 @@ class RunStop:
         _check_choice("reason", self.reason, STOP_REASONS)
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BatchEntry:
+    """One message inside a :class:`Batch`: its key expression and its encoded bytes."""
+
+    schema_name: ClassVar[str] = "ncs.v1.BatchEntry"
+
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Batch:
+    """Several messages of one kind that one node publishes at once (a group process's
+    loops at a tick), in one Zenoh put on ``ncs/<run>/batch/<kind>/<node>``: each Zenoh
+    message costs ~80 us of CPU on the sender and on every receiver, whatever its size.
+    Receivers and the recorder unpack the entries, which are recorded on their own keys:
+    the recording is the same as with one put per message."""
+
+    schema_name: ClassVar[str] = "ncs.v1.Batch"
+
+    entries: tuple[BatchEntry, ...] = ()
+
+
 # --------------------------------------------------------------------------- proto schema
 
 # Field specs in proto field-number order (number = position + 1). A type is a scalar
@@ -496,6 +519,11 @@ _SPEC: dict[str, tuple[tuple[str, str], ...]] = {
         ("reason", "string"),
         ("detail", "string"),
     ),
+    "BatchEntry": (
+        ("key", "string"),
+        ("payload", "bytes"),
+    ),
+    "Batch": (("entries", "repeated BatchEntry"),),
 }
 
 _FD = descriptor_pb2.FieldDescriptorProto
@@ -505,6 +533,7 @@ _SCALAR_TYPES = {
     "uint64": _FD.TYPE_UINT64,
     "double": _FD.TYPE_DOUBLE,
     "string": _FD.TYPE_STRING,
+    "bytes": _FD.TYPE_BYTES,
 }
 _MAP_RE = re.compile(r"map<string,(\w+)>")
 
@@ -577,6 +606,8 @@ _PbPlantState = _PB["PlantState"]
 _PbChannelEvent = _PB["ChannelEvent"]
 _PbNodeStatus = _PB["NodeStatus"]
 _PbRunStop = _PB["RunStop"]
+_PbBatchEntry = _PB["BatchEntry"]
+_PbBatch = _PB["Batch"]
 
 
 def file_descriptor_proto() -> descriptor_pb2.FileDescriptorProto:
@@ -798,6 +829,26 @@ def _stop_from_pb(p: Any) -> RunStop:
     return RunStop(stamp_ns=p.stamp_ns, ticks_done=p.ticks_done, reason=p.reason, detail=p.detail)
 
 
+def _entry_to_pb(m: BatchEntry) -> ProtoMessage:
+    return _PbBatchEntry(key=m.key, payload=m.payload)
+
+
+def _entry_from_pb(p: Any) -> BatchEntry:
+    return BatchEntry(key=p.key, payload=p.payload)
+
+
+def _batch_to_pb(m: Batch) -> ProtoMessage:
+    return _PbBatch(entries=[_PbBatchEntry(key=e.key, payload=e.payload) for e in m.entries])
+
+
+def _batch_from_pb(p: Any) -> Batch:
+    return Batch(entries=tuple(BatchEntry(key=e.key, payload=e.payload) for e in p.entries))
+
+
+def _batch_nested(p: Any) -> tuple[Any, ...]:
+    return tuple(p.entries)
+
+
 def _reply_nested(p: Any) -> tuple[Any, ...]:
     return tuple(getattr(p, n) for n in ("sequence", "stats") if p.HasField(n))
 
@@ -837,6 +888,8 @@ _CODEC_LIST = (
     _codec(ChannelEvent, _event_to_pb, _event_from_pb),
     _codec(NodeStatus, _status_to_pb, _status_from_pb),
     _codec(RunStop, _stop_to_pb, _stop_from_pb),
+    _codec(BatchEntry, _entry_to_pb, _entry_from_pb),
+    _codec(Batch, _batch_to_pb, _batch_from_pb, _batch_nested),
 )
 
 _BY_TYPE: dict[type, _Codec] = {c.cls: c for c in _CODEC_LIST}
@@ -952,6 +1005,8 @@ __all__ = [
     "ROLES",
     "STOP_REASONS",
     "Apply",
+    "Batch",
+    "BatchEntry",
     "ChannelEvent",
     "ChannelEventKind",
     "ControlSequence",

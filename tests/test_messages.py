@@ -144,13 +144,20 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         reason=st.sampled_from(m.STOP_REASONS),
         detail=TEXT,
     ),
+    m.BatchEntry: st.builds(m.BatchEntry, key=TEXT, payload=st.binary(max_size=40)),
+    m.Batch: st.builds(
+        m.Batch,
+        entries=st.lists(
+            st.builds(m.BatchEntry, key=TEXT, payload=st.binary(max_size=40)), max_size=4
+        ).map(tuple),
+    ),
 }
 ANY_MESSAGE = st.one_of(*STRATEGIES.values())
 
 
 def test_every_message_type_has_a_strategy() -> None:
     assert set(STRATEGIES) == set(m.MESSAGE_TYPES.values())
-    assert len(m.MESSAGE_TYPES) == 11
+    assert len(m.MESSAGE_TYPES) == 13
     for name, cls in m.MESSAGE_TYPES.items():
         assert cls.schema_name == name == f"ncs.v1.{cls.__name__}"
 
@@ -325,6 +332,10 @@ def test_key_layout() -> None:
     assert keys.run_stop(r) == f"ncs/{r}/run/stop"
     assert keys.everything(r) == f"ncs/{r}/**"
     assert keys.every_loop(r, "state") == f"ncs/{r}/loop/*/state"
+    assert keys.batch(r, "state", "plant/group-0-1") == f"ncs/{r}/batch/state/plant/group-0-1"
+    assert keys.every_batch(r, "reply") == f"ncs/{r}/batch/reply/**"
+    assert keys.batch_kind_of(keys.channel_event(r)) == "event"
+    assert keys.batch_kind_of(keys.tick(r)) is None
 
 
 @given(run=NAMES, loop=NAMES, node=NODES)
@@ -342,6 +353,7 @@ def test_parse_inverts_every_builder(run: str, loop: str, node: str) -> None:
         keys.liveliness(run, node): ("liveliness", node),
         keys.run_start(run): ("run_start", None),
         keys.run_stop(run): ("run_stop", None),
+        keys.batch(run, "measurement", node): ("batch", node),
     }
     assert {kind for kind, _ in built.values()} == set(keys.KIND_SCHEMA)
     for key, (kind, name) in built.items():
@@ -361,6 +373,7 @@ def test_schema_table() -> None:
     assert {c for c in keys.KIND_SCHEMA.values() if c} == set(m.MESSAGE_TYPES.values()) - {
         m.ControlSequence,
         m.SolverStats,
+        m.BatchEntry,
     }
 
 
