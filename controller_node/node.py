@@ -50,27 +50,32 @@ def serve(
             while (more := node.next(0.0)) is not None:  # everything already waiting
                 batch.append(more[1])
             newest = newest_per_loop(batch)
-            for msg in batch:
-                if isinstance(msg, Measurement):
-                    if msg.loop not in ctrls:
-                        node.protocol_error(
-                            keys.measurement(run_id, "?"),
-                            f"measurement for loop index {msg.loop} not hosted here",
-                        )
-                        continue
-                    if newest[msg.loop] is not msg:
-                        skipped += 1
-                        node.publish(k_event, skipped_event(msg, newest[msg.loop].t))
-                        continue
-                    reply = ctrls[msg.loop].on_measurement(msg, time.time_ns())
-                    node.publish(k_reply[msg.loop], reply)
-                    handled += 1
-                elif isinstance(msg, RunStop):
-                    node.status(
-                        NodeState.DONE,
-                        f"{handled} measurements handled, {skipped} skipped: {msg.reason}",
-                    )
-                    return 0
+            stop = None
+            with node.batching():  # the replies to what was waiting: one put
+                for msg in batch:
+                    if isinstance(msg, Measurement):
+                        if msg.loop not in ctrls:
+                            node.protocol_error(
+                                keys.measurement(run_id, "?"),
+                                f"measurement for loop index {msg.loop} not hosted here",
+                            )
+                            continue
+                        if newest[msg.loop] is not msg:
+                            skipped += 1
+                            node.publish(k_event, skipped_event(msg, newest[msg.loop].t))
+                            continue
+                        reply = ctrls[msg.loop].on_measurement(msg, time.time_ns())
+                        node.publish(k_reply[msg.loop], reply)
+                        handled += 1
+                    elif isinstance(msg, RunStop):
+                        stop = msg
+                        break
+            if stop is not None:  # after the batch went out, so that the counts hold it
+                node.status(
+                    NodeState.DONE,
+                    f"{handled} measurements handled, {skipped} skipped: {stop.reason}",
+                )
+                return 0
     except Stop:
         node.status(NodeState.DONE, f"interrupted after {handled} measurements")
         return 130

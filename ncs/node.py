@@ -10,6 +10,7 @@ prove nothing was lost.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import queue
@@ -27,7 +28,16 @@ from ncs.net import NetConfig, net_config, open_session, parse_loops
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import ConfigError, NcsError, ProtocolError, RunError
-from schemas.messages import ChannelEvent, ChannelEventKind, NodeState, NodeStatus, decode, encode
+from schemas.messages import (
+    Batch,
+    BatchEntry,
+    ChannelEvent,
+    ChannelEventKind,
+    NodeState,
+    NodeStatus,
+    decode,
+    encode,
+)
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +86,9 @@ class Node:
         self._recorder_done = threading.Event()
         self._lock = threading.Lock()
         self._parent = os.getppid() if exit_with_parent else None
+        self._batch: list[tuple[str, str, bytes]] | None = None  # (batch kind, key, bytes)
+        self._batch_kind: dict[str, str | None] = {}  # key -> its batch kind (cache)
+        self._batch_filters: dict[str, list[tuple[Any, type | None]]] = {}
 
     # -- life cycle
 
@@ -152,16 +165,53 @@ class Node:
     # -- publishing
 
     def publish(self, key: str, msg: Any) -> None:
+        data = encode(msg)
+        if self._batch is not None:
+            kind = self._batch_kind.get(key, "?")
+            if kind == "?":
+                kind = self._batch_kind[key] = keys.batch_kind_of(key)
+            if kind is not None:
+                self._batch.append((kind, key, data))
+                return
+        self._put(key, data)
+        with self._lock:
+            self.published[key] += 1
+
+    def _put(self, key: str, data: bytes) -> None:
         pub = self._pubs.get(key)
         if pub is None:
             # BLOCK, not the default DROP: a full queue must slow us down, never lose a message
             pub = self._pubs[key] = self.session.declare_publisher(
                 key, congestion_control=zenoh.CongestionControl.BLOCK
             )
-        data = encode(msg)
-        with self._lock:
-            pub.put(data)
-            self.published[key] += 1
+        pub.put(data)
+
+    @contextlib.contextmanager
+    def batching(self):
+        """Within this block, messages that can travel in a Batch (measurements, replies,
+        states, channel events) are held, then sent as one put per kind: a lone message on
+        its own key, several in a ``Batch`` on ``ncs/<run>/batch/<kind>/<node>``. Counts stay
+        per message key, and the recorder records each entry on its own key."""
+        if self._batch is not None:  # nested: the outer block sends
+            yield
+            return
+        self._batch = []
+        try:
+            yield
+        finally:
+            held, self._batch = self._batch, None
+            by_kind: dict[str, list[tuple[str, bytes]]] = {}
+            for kind, key, data in held:
+                by_kind.setdefault(kind, []).append((key, data))
+            for kind, items in by_kind.items():
+                if len(items) == 1:
+                    self._put(*items[0])
+                else:
+                    batch = Batch(entries=tuple(BatchEntry(key=k, payload=d) for k, d in items))
+                    self._put(keys.batch(self.run_id, kind, self.node), encode(batch))
+                with self._lock:
+                    for key, _ in items:
+                        self.published[key] += 1
 
     def status(self, state: NodeState, detail: str = "") -> None:
         msg = NodeStatus(
@@ -234,7 +284,16 @@ class Node:
     # -- receiving
 
     def subscribe(self, key: str, schema: type | None = None) -> None:
-        """Decode every sample on ``key`` and queue ``(key, msg)``; bad bytes are counted."""
+        """Decode every sample on ``key`` and queue ``(key, msg)``; bad bytes are counted.
+
+        Messages of a kind that travels in batches (see ``batching``) are also taken out of
+        the batches of that kind whose entries' keys match ``key``."""
+        kind = _batch_kind_of_expr(key)
+        if kind is not None:
+            first = kind not in self._batch_filters
+            self._batch_filters.setdefault(kind, []).append((zenoh.KeyExpr(key), schema))
+            if first:
+                self._subscribe_batches(kind)
 
         def on_sample(sample: Any) -> None:
             k = str(sample.key_expr)
@@ -247,6 +306,40 @@ class Node:
             self.inbox.put((k, msg, time.monotonic_ns()))
 
         self._keep.append(self.session.declare_subscriber(key, on_sample))
+
+    def _subscribe_batches(self, kind: str) -> None:
+        filters = self._batch_filters[kind]
+        want = keys.BATCH_KINDS[kind]
+        matches: dict[str, type | None | bool] = {}  # entry key -> schema, False: not ours
+
+        def on_batch(sample: Any) -> None:
+            k = str(sample.key_expr)
+            arrived = time.monotonic_ns()
+            try:
+                batch = decode(Batch, sample.payload.to_bytes())
+            except ProtocolError as exc:
+                self.inbox.put(("__protocol_error__", (k, str(exc))))
+                return
+            for e in batch.entries:
+                cls = matches.get(e.key)
+                if cls is None and e.key not in matches:
+                    cls = _match(e.key, want, filters)
+                    if len(matches) < 10_000:  # garbage keys must not grow it without end
+                        matches[e.key] = cls
+                if cls is False:
+                    continue
+                try:
+                    if cls is True:
+                        raise ProtocolError(f"batch entry key {e.key!r} is not a {kind} key")
+                    msg = decode(cls or keys.schema_for(e.key), e.payload)
+                except ProtocolError as exc:
+                    self.inbox.put(("__protocol_error__", (k, str(exc))))
+                    continue
+                self.inbox.put((e.key, msg, arrived))
+
+        self._keep.append(
+            self.session.declare_subscriber(keys.every_batch(self.run_id, kind), on_batch)
+        )
 
     def watch_liveliness(self, key: str) -> None:
         """Queue ``("__alive__", (key, True|False))`` for tokens appearing and vanishing."""
@@ -302,6 +395,31 @@ class Node:
             detail=f"{self.node} rejected message #{n} on {key}: {detail}"[:500],
         )
         self.publish(keys.channel_event(self.run_id), ev)
+
+
+def _batch_kind_of_expr(key_expr: str) -> str | None:
+    """The batch kind of the messages a subscription key expression (maybe with ``*``)
+    receives: by the last chunk, as every batchable kind has its own last chunk."""
+    last = key_expr.rsplit("/", 1)[-1]
+    return {"measurement": "measurement", "reply": "reply", "state": "state", "event": "event"}.get(
+        last
+    )
+
+
+def _match(entry_key: str, want: str, filters: list[tuple[Any, type | None]]):
+    """For a batch entry: its schema if a subscription wants it, False if none does, True if
+    its key is not one of the batch's kind (a protocol error)."""
+    try:
+        kind = keys.parse(entry_key)[1]
+    except ProtocolError:
+        return True
+    if kind != want:
+        return True
+    ke = zenoh.KeyExpr(entry_key)
+    for expr, schema in filters:
+        if expr.intersects(ke):
+            return schema or keys.KIND_SCHEMA[kind]
+    return False
 
 
 def node_main(

@@ -34,7 +34,7 @@ from ncs.recording import open_writer, run_metadata
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import ProtocolError, RunError
-from schemas.messages import NodeState, NodeStatus, RunStop, decode
+from schemas.messages import Batch, NodeState, NodeStatus, RunStop, decode
 
 log = logging.getLogger(__name__)
 
@@ -71,23 +71,31 @@ class Recorder:
     def _on_sample(self, sample, key: str) -> None:
         if self.writer.closed:  # the run is over and the file final: nothing more goes in
             return
-        data = sample.payload.to_bytes()
-        now = time.time_ns()
+        self.record(key, sample.payload.to_bytes(), time.time_ns())
+
+    def record(
+        self, key: str, data: bytes, now: int, *, batch_kind: str | None = None, via: str = ""
+    ) -> None:
+        """One message on its key; a Batch is recorded entry by entry on the entries' keys
+        (each must be a key of this run of the batch's kind), never as a topic of its own;
+        a bad entry is kept raw on ``<batch key>/_invalid`` (``via``)."""
         try:
-            kind = keys.parse(key)[1]
+            run_id, kind, _ = keys.parse(key)
+            if run_id != self.run_id:
+                raise ProtocolError(f"{key} is not a key of run {self.run_id}")
+            if batch_kind is not None and kind != keys.BATCH_KINDS[batch_kind]:
+                raise ProtocolError(f"a {batch_kind} batch holds an entry on {key}")
             cls = keys.KIND_SCHEMA[kind]
             if cls is None:
                 raise ProtocolError(f"{key} carries no messages")
             msg = decode(cls, data)
         except ProtocolError as exc:
-            with self.lock:
-                self.invalid += 1
-                n = self.invalid
-            if n <= 10 or n % 1000 == 0:  # a flood of garbage must not flood the log
-                log.error(
-                    "protocol error #%d on %s: %s (kept raw on %s/_invalid)", n, key, exc, key
-                )
-            self.writer.write(key + "/_invalid", "", data, log_time_ns=now)
+            self._invalid(via or key, data, now, exc)
+            return
+        if isinstance(msg, Batch) and batch_kind is None:
+            bkind = key.split("/")[3]  # ncs/<run>/batch/<kind>/<node>
+            for e in msg.entries:
+                self.record(e.key, e.payload, now, batch_kind=bkind, via=key)
             return
         self.writer.write(
             key,
@@ -102,6 +110,14 @@ class Recorder:
             self.live.on_message(key, msg, now)
         if isinstance(msg, NodeStatus | RunStop) and self.on_control is not None:
             self.on_control(key, msg)
+
+    def _invalid(self, key: str, data: bytes, now: int, exc: Exception) -> None:
+        with self.lock:
+            self.invalid += 1
+            n = self.invalid
+        if n <= 10 or n % 1000 == 0:  # a flood of garbage must not flood the log
+            log.error("protocol error #%d on %s: %s (kept raw on %s/_invalid)", n, key, exc, key)
+        self.writer.write(key + "/_invalid", "", data, log_time_ns=now)
 
 
 class SampleFifo:

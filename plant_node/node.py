@@ -44,8 +44,9 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -
     pending: list[tuple[str, object]] = []
 
     def flush() -> None:
-        for key, out in pending:
-            node.publish(key, out)
+        with node.batching():  # one put per kind for all hosted loops
+            for key, out in pending:
+                node.publish(key, out)
         pending.clear()
 
     stop: RunStop | None = None
@@ -92,9 +93,11 @@ def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -
                 stop, stop_by = msg, time.monotonic() + STOP_DRAIN_S
             while early and early[0].t <= applied + 1:
                 tick = early.pop(0)
-                for i in tick.granted:
-                    if i in plants:
-                        node.publish(k_meas[i], plants[i].measurement(tick.t, time.time_ns()))
+                with node.batching():
+                    for i in tick.granted:
+                        if i in plants:
+                            m = plants[i].measurement(tick.t, time.time_ns())
+                            node.publish(k_meas[i], m)
             if stop is not None and applied >= stop.ticks_done - 1:
                 break
         flush()

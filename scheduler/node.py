@@ -267,8 +267,9 @@ class SchedulerRun:
         for i in sorted(replies):
             events += self.channel.submit(replies[i], t, time.time_ns())
         self.node.publish(self.k_apply, self.channel.apply(t, time.time_ns()))
-        for ev in events:
-            self.node.publish(self.k_event, ev)
+        with self.node.batching():
+            for ev in events:
+                self.node.publish(self.k_event, ev)
         if self.clock.realtime:
             self.collect_states(t)
 

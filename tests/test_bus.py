@@ -30,6 +30,7 @@ from schemas.messages import (
     NodeState,
     NodeStatus,
     ReplyKind,
+    RunStop,
 )
 
 pytestmark = pytest.mark.integration
@@ -519,3 +520,77 @@ def test_a_plant_applies_the_ticks_a_runstop_overtook(tmp_path):
     assert [st.t for st in states] == [0, 1, 2]
     done = [f for f in finals if f.state == NodeState.DONE]
     assert done and done[-1].published[keys.state(run_id, "a")] == 3
+
+
+def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_path):
+    """--group: a process hosting several loops sends the messages of one kind at a tick as
+    one Batch; the recording is the same as with one put each (export = simulate, counts
+    hold, no batch topic). Bad batches (garbage, an entry of another kind: a smuggled
+    RunStop, a garbled entry) are protocol errors, kept raw on ``<batch key>/_invalid``."""
+    from schemas.messages import Batch, BatchEntry, decode, encode
+
+    port, run_id = free_port(), keys.new_run_id()
+    path = ROOT / "scenarios" / "round-robin.toml"
+    done = threading.Event()
+    seen: list[int] = []  # entries per batch this observer saw
+    k_smuggle = keys.batch(run_id, "reply", "controller/intruder")
+    k_garbage = keys.batch(run_id, "measurement", "plant/intruder")
+    smuggled = encode(
+        Batch(
+            entries=(
+                BatchEntry(
+                    key=keys.run_stop(run_id),
+                    payload=encode(RunStop(stamp_ns=1, ticks_done=1, reason="failed", detail="")),
+                ),
+            )
+        )
+    )
+    garbled_entry = encode(
+        Batch(entries=(BatchEntry(key=keys.measurement(run_id, "loop-b"), payload=b"\xff\x00"),))
+    )
+
+    def observe_and_garble() -> None:
+        with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+            sub = s.declare_subscriber(
+                f"ncs/{run_id}/batch/**",
+                lambda smp: (
+                    seen.append(len(decode(Batch, smp.payload.to_bytes()).entries))
+                    if "intruder" not in str(smp.key_expr)
+                    else None
+                ),
+            )
+            deadline = time.monotonic() + 120
+            while not done.is_set() and time.monotonic() < deadline:
+                s.put(k_smuggle, smuggled)
+                s.put(k_garbage, b"\xff\x00garbage\x13")
+                s.put(k_garbage, garbled_entry)
+                time.sleep(0.02)
+            sub.undeclare()
+
+    th = threading.Thread(target=observe_and_garble, daemon=True)
+    th.start()
+    try:
+        rep = launch(
+            sc.load(path), out=tmp_path / "g.mcap", ticks=300, port=port, run_id=run_id,
+            group=True, timeout_s=120,
+        )  # fmt: skip
+    finally:
+        done.set()
+        th.join(10)
+    assert rep.returncode == 0, rep.message
+    assert export_csv(rep.out) == simulate_csv(path, 300)
+    rec = open_recording(rep.out)
+    assert rec.metadata()["recorder"]["count_check"] == "ok"
+    counts = rec.summary_counts()
+    assert counts[keys.run_stop(run_id)] == 1  # the smuggled one was not taken
+    assert counts[keys.state(run_id, "loop-a")] == 300
+    assert not [t for t in counts if "/batch/" in t and not t.endswith("/_invalid")]
+    assert counts.get(k_smuggle + "/_invalid", 0) >= 1
+    assert counts.get(k_garbage + "/_invalid", 0) >= 2
+    assert seen and max(seen) == 3  # the three loops' states of a tick went as one put
+    finals = [
+        m
+        for _, m in messages(rep.out)
+        if isinstance(m, NodeStatus) and m.role == "controller" and m.state == NodeState.DONE
+    ]
+    assert finals and finals[-1].protocol_errors >= 1  # the controller rejected them too
