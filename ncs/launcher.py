@@ -37,6 +37,8 @@ from schemas.messages import Tick, decode
 log = logging.getLogger(__name__)
 
 STOP_GRACE_S = 10.0
+RECORDER_IDLE_S = STOP_GRACE_S + 5  # after the run: the recorder's file may not grow this long
+RECORDER_DRAIN_MAX_S = 300.0
 
 
 @dataclass
@@ -286,7 +288,7 @@ def launch(
                         start_new_session=True,
                     )
                 k.started_ns = time.monotonic_ns()
-            rc, message = _supervise(kids, timeout_s=timeout_s)
+            rc, message = _supervise(kids, timeout_s=timeout_s, out=out)
         except KeyboardInterrupt as exc:
             why = str(exc) or "Ctrl-C"
             rc, message = 130, f"interrupted ({why}): run stopped, recording finalised"
@@ -352,11 +354,24 @@ def _open_hub(
     raise AssertionError("unreachable")
 
 
-def _supervise(kids: list[Child], *, timeout_s: float) -> tuple[int, str]:
-    """Wait for the scheduler and recorder to end; a child failing ends the run."""
+def _size(path: Path | None) -> int:
+    try:
+        return path.stat().st_size if path is not None else -1
+    except OSError:
+        return -1
+
+
+def _supervise(kids: list[Child], *, timeout_s: float, out: Path | None = None) -> tuple[int, str]:
+    """Wait for the scheduler and recorder to end; a child failing ends the run.
+
+    After the scheduler has ended, the recorder may still be recording what it is behind
+    on (an overloaded real-time run): it is given RECORDER_IDLE_S without its file growing,
+    and RECORDER_DRAIN_MAX_S in all, before it is stopped."""
     deadline = time.monotonic() + timeout_s
     by_name = {k.name: k for k in kids}
     sched, rec = by_name["scheduler"].proc, by_name["recorder"].proc
+    drain_until = idle_since = None
+    size = -1
     while True:
         codes = {k.name: k.proc.poll() for k in kids}  # one snapshot, before we stop anyone
         failed = [n for n, c in codes.items() if c not in (None, 0)]
@@ -378,13 +393,19 @@ def _supervise(kids: list[Child], *, timeout_s: float) -> tuple[int, str]:
         if codes["scheduler"] == 0 and codes["recorder"] == 0:
             return 0, ""
         if codes["scheduler"] == 0:
+            now = time.monotonic()
+            if drain_until is None:
+                drain_until, idle_since, size = now + RECORDER_DRAIN_MAX_S, now, _size(out)
             try:
-                rec.wait(timeout=STOP_GRACE_S + 5)
+                rec.wait(timeout=0.5)
             except subprocess.TimeoutExpired:
-                _stop_all(kids)
-                return 1, "recorder did not finish after the run ended:\n" + by_name[
-                    "recorder"
-                ].tail()
+                if (grown := _size(out)) != size:
+                    size, idle_since = grown, now
+                if now - idle_since > RECORDER_IDLE_S or now > drain_until:
+                    _stop_all(kids)
+                    return 1, "recorder did not finish after the run ended:\n" + by_name[
+                        "recorder"
+                    ].tail()
             continue
         if time.monotonic() > deadline:
             _stop_all(kids, first=("scheduler",))

@@ -399,3 +399,41 @@ def test_sigterm_to_the_launcher_stops_the_run_and_finalises(router, tmp_path, m
         alive = [n for n, p in run.obs.pids.items() if _is_ours(p, run.run_id)]
         assert not alive, f"still running after the launcher got SIGTERM: {alive}"
     check_recording(run, seen_up_to=t_fault)
+
+
+# ------------------------------------------------------------------ a recorder behind at the end
+
+
+def _child(name: str, code: str):
+    from ncs.launcher import Child
+
+    proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+    return Child(name=name, argv=[], proc=proc)
+
+
+@pytest.mark.parametrize("writes", [True, False])
+def test_launcher_waits_for_a_recorder_that_is_still_writing(tmp_path, monkeypatch, writes):
+    """After the scheduler ends, a recorder still catching up (its file growing) is waited
+    for past the idle limit; one whose file stopped growing is stopped after it. Real child
+    processes stand in for the scheduler and the recorder; the limit is cut to 1 s."""
+    from ncs import launcher
+
+    monkeypatch.setattr(launcher, "RECORDER_IDLE_S", 1.0)
+    out = tmp_path / "run.mcap"
+    out.write_bytes(b"")
+    body = "f.write(b'x' * 100); f.flush(); " if writes else ""
+    rec = _child(
+        "recorder",
+        f"import time\nwith open({str(out)!r}, 'ab') as f:\n"
+        f"    for _ in range(12):\n        {body}time.sleep(0.25)",
+    )  # about 3 s, three times the idle limit
+    kids = [_child("scheduler", "pass"), rec]
+    t0 = time.monotonic()
+    rc, message = launcher._supervise(kids, timeout_s=60, out=out)
+    took = time.monotonic() - t0
+    if writes:
+        assert (rc, message) == (0, "") and took >= 2.5
+        assert out.stat().st_size == 1200
+    else:
+        assert rc == 1 and "recorder did not finish" in message and took < 2.9
+        assert rec.proc.returncode is not None  # stopped, not left running
