@@ -338,26 +338,22 @@ def per_tick(ticks: int, repeats: int) -> dict:
                 for attempt in range(3):  # a failed run is reported, then tried again
                     run_id = f"bench-{conf}-{i}-{attempt}"
                     out = Path(tmp) / f"{run_id}.mcap"
-                    if conf == "peer":
+                    with contextlib.ExitStack() as stack:
+                        connect = None
+                        if conf == "router":
+                            r = stack.enter_context(
+                                RouterProcess([f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT)
+                            )
+                            connect = r.endpoint
                         rep = launch(
                             scenario,
                             out=out,
                             ticks=ticks,
                             mode="lockstep",
                             run_id=run_id,
+                            connect=connect,
                             timeout_s=120,
                         )
-                    else:
-                        with RouterProcess([f"tcp/127.0.0.1:{free_port()}"], cwd=ROOT) as r:
-                            rep = launch(
-                                scenario,
-                                out=out,
-                                ticks=ticks,
-                                mode="lockstep",
-                                run_id=run_id,
-                                connect=r.endpoint,
-                                timeout_s=120,
-                            )
                     if rep.returncode == 0:
                         break
                     failures[conf].append(rep.message.splitlines()[-1][:300])

@@ -40,6 +40,38 @@ class Decision:
         return self.u is None
 
 
+def loop_ocp(
+    loop: LoopSpec,
+    H: int,
+    *,
+    contraction: bool,
+    name: str,
+    soft: bool = False,
+    solver: str = "sqp",
+    model=None,
+    V=None,
+) -> Ocp:
+    """The OCP of ``loop`` over ``H`` steps, with the loop's bounds and soft penalty;
+    ``model`` (compiled) and ``V`` are built from the loop unless given."""
+    model = model if model is not None else compile_model(loop.model)
+    return Ocp(
+        g=model.g,
+        V=V if V is not None else make_V(loop),
+        n=loop.n,
+        m=loop.m,
+        H=H,
+        contraction=contraction,
+        u_min=loop.u_min,
+        u_max=loop.u_max,
+        x_min=loop.x_min,
+        x_max=loop.x_max,
+        soft=soft,
+        penalty=loop.soft_penalty,
+        solver=solver,
+        name=name,
+    )
+
+
 class Policy:
     """Base: OCPs built once per horizon in the constructor, plan kept for tails."""
 
@@ -55,22 +87,15 @@ class Policy:
         self._softs: dict[int, Ocp] = {}
 
     def _ocp(self, H: int, *, contraction: bool, soft: bool = False, name: str) -> Ocp:
-        lp = self.loop
-        return Ocp(
-            g=self.model.g,
-            V=self.V,
-            n=lp.n,
-            m=lp.m,
-            H=H,
+        return loop_ocp(
+            self.loop,
+            H,
             contraction=contraction,
-            u_min=lp.u_min,
-            u_max=lp.u_max,
-            x_min=lp.x_min,
-            x_max=lp.x_max,
             soft=soft,
-            penalty=lp.soft_penalty,
-            solver=self.solver,
             name=name,
+            solver=self.solver,
+            model=self.model,
+            V=self.V,
         )
 
     def on_grant(self, t: int, x: np.ndarray) -> Decision:  # pragma: no cover - abstract

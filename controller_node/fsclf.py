@@ -154,23 +154,9 @@ def level_set_samples(loop: LoopSpec, count: int, rng: np.random.Generator) -> n
 
 
 def _block_ocp(loop: LoopSpec, M: int):
-    from controller_node.ocp import Ocp
-    from plant_node.models import compile_model
+    from controller_node.algorithms import loop_ocp  # algorithms imports this module
 
-    model = compile_model(loop.model)
-    return Ocp(
-        g=model.g,
-        V=make_V(loop),
-        n=loop.n,
-        m=loop.m,
-        H=M,
-        contraction=True,
-        u_min=loop.u_min,
-        u_max=loop.u_max,
-        x_min=loop.x_min,
-        x_max=loop.x_max,
-        name="OCP-1",
-    )
+    return loop_ocp(loop, M, contraction=True, name="OCP-1")
 
 
 def _certify_sampled(loop: LoopSpec, *, max_M: int, samples: int, seed: int) -> Certificate:

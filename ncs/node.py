@@ -401,9 +401,7 @@ def _batch_kind_of_expr(key_expr: str) -> str | None:
     """The batch kind of the messages a subscription key expression (maybe with ``*``)
     receives: by the last chunk, as every batchable kind has its own last chunk."""
     last = key_expr.rsplit("/", 1)[-1]
-    return {"measurement": "measurement", "reply": "reply", "state": "state", "event": "event"}.get(
-        last
-    )
+    return last if last in keys.BATCH_KINDS else None
 
 
 def _match(entry_key: str, want: str, filters: list[tuple[Any, type | None]]):

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import io
 import json
 import os
 import re
@@ -26,6 +25,7 @@ import time
 from pathlib import Path
 
 import pytest
+from busutil import export_csv, simulate_csv
 
 from ncs import net as ncsnet
 from ncs import router as ncsrouter
@@ -341,23 +341,7 @@ def test_a_run_through_the_auth_router_is_closed_to_intruders(auth_router, tmp_p
     topics = rec.summary_counts()
     assert not [t for t in topics if t.endswith("/_invalid")], topics  # no garbage got in
     assert rec.metadata()["recorder"]["invalid"] == "0"
-    from ncs.cli import cmd_simulate
-    from ncs.export import cmd_export
-
-    cmd_export(argparse.Namespace(recording=rep.out, csv=str(tmp_path / "run.csv")))
-    with contextlib.redirect_stdout(io.StringIO()):
-        cmd_simulate(
-            argparse.Namespace(
-                scenario=ROOT / "scenarios" / "round-robin.toml",
-                ticks=None,
-                csv=str(tmp_path / "sim.csv"),
-                out=None,
-                loops=None,
-                solver="sqp",
-                no_progress=True,
-            )
-        )
-    assert (tmp_path / "run.csv").read_bytes() == (tmp_path / "sim.csv").read_bytes()
+    assert export_csv(rep.out) == simulate_csv(ROOT / "scenarios" / "round-robin.toml")
 
 
 # ----------------------------------------------------------------------------- TLS
@@ -469,20 +453,4 @@ def test_a_run_over_tls_with_credentials_equals_simulate(
         timeout_s=120,
     )
     assert rep.returncode == 0, rep.message
-    from ncs.cli import cmd_simulate
-    from ncs.export import cmd_export
-
-    cmd_export(argparse.Namespace(recording=rep.out, csv=str(tmp_path / "run.csv")))
-    with contextlib.redirect_stdout(io.StringIO()):
-        cmd_simulate(
-            argparse.Namespace(
-                scenario=ROOT / "scenarios" / "round-robin.toml",
-                ticks=None,
-                csv=str(tmp_path / "sim.csv"),
-                out=None,
-                loops=None,
-                solver="sqp",
-                no_progress=True,
-            )
-        )
-    assert (tmp_path / "run.csv").read_bytes() == (tmp_path / "sim.csv").read_bytes()
+    assert export_csv(rep.out) == simulate_csv(ROOT / "scenarios" / "round-robin.toml")
