@@ -15,6 +15,7 @@ import logging
 import socket
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from schemas.errors import ConfigError
 
@@ -100,6 +101,12 @@ def zenoh_config(net: NetConfig, *, config_file: str | None = None):
     import zenoh
 
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    if config_file is None or "shared_memory" not in Path(config_file).read_text("utf-8"):
+        # Zenoh's default puts every message over 3 KiB (a big batch) into a 16 MiB
+        # shared-memory pool per process, mapped by every local receiver too: RSS grows by
+        # 16 MiB per pool touched, and between network namespaces that share /dev/shm the
+        # data bypasses the links under test. A config file that names it keeps its choice.
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     conf.insert_json5("mode", json.dumps(net.mode))
     conf.insert_json5("connect/endpoints", json.dumps(list(net.connect)))
     if net.mode != "client":
