@@ -41,9 +41,10 @@ log = logging.getLogger(__name__)
 FINAL_STATUS_TIMEOUT_S = 10.0  # after RunStop: wait this long for the nodes' final counts
 INTERRUPTED_GRACE_S = 2.0  # after SIGINT/SIGTERM (the launcher kills after 10 s)
 FLUSH_EVERY_S = 1.0
-FIFO_CAPACITY = 1024  # samples waiting for the main thread; then Zenoh blocks (see above)
-# (small: a waiting sample may pin its whole receive batch; at 65 536 the 1 kHz soak's
-# recorder peaked at 304 MiB)
+FIFO_CAPACITY = 128  # samples waiting for the main thread; then Zenoh blocks (see above)
+# (small: a waiting sample pins the whole Zenoh receive batch it came in, up to 64 KiB,
+# so the FIFO can hold up to 128 x 64 KiB = 8 MiB. Measured in the overloaded 1 kHz soak:
+# 1024 samples grew the recorder's RSS by +40 MiB, 64 by +8.5 MiB, with the same lag)
 WAKE_PERIOD_S = 0.05
 DRAIN_BATCH = 256
 
