@@ -6,7 +6,10 @@ The run is ``ncs.launcher.launch`` of scenarios/round-robin.toml in real time, t
 hub on a loopback port this benchmark connects an observer session to. The observer learns
 every node's pid from its ``NodeStatus`` and samples ``VmRSS`` (and ``VmHWM``, the peak) from
 ``/proc/<pid>/status`` at the first tick and then every ``--sample-period`` seconds until the
-run stops: "start" is the first sample, "end" the last one before ``RunStop``.
+run stops: "start" is the first sample, "end" the last one before ``RunStop``; the report
+also shows RSS at each quarter of the run (a plateau and a leak can end alike), anonymous
+and file-backed memory apart, and fails (exit 1) if a process grew more than ``--rss-bound``
+MiB (default 16).
 
 From the recording (MCAP), after the run:
 
@@ -39,6 +42,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = ROOT / "scenarios" / "round-robin.toml"
+# The stated bound on memory growth per process over a soak (RSS at the end minus RSS at
+# tick 0). Measured: at most +12.6 MiB at 1 kHz (overloaded: every tick misses here) and
+# +3 MiB at rates that hold; the growth comes in the first seconds, then RSS stays flat.
+RSS_BOUND_MIB = 16.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,6 +64,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=1.0,
         metavar="S",
         help="RSS sampling period (default 1 s)",
+    )
+    p.add_argument(
+        "--rss-bound",
+        type=float,
+        default=RSS_BOUND_MIB,
+        metavar="MIB",
+        help=f"fail if a process's RSS ends more than this above its start "
+        f"(default {RSS_BOUND_MIB:g} MiB)",
     )
     p.add_argument("--out", type=Path, help="keep the recording here (default: a temp dir)")
     p.add_argument(
@@ -81,7 +96,7 @@ def _status_kib(pid: int) -> dict[str, int] | None:
     out = {}
     for line in text.splitlines():
         key, _, value = line.partition(":")
-        if key in ("VmRSS", "VmHWM"):
+        if key in ("VmRSS", "VmHWM", "RssAnon", "RssFile", "RssShmem"):
             out[key] = int(value.split()[0])
     return out
 
@@ -94,6 +109,9 @@ class Observer:
         self.pids: dict[str, int] = {}
         self.first: dict[str, dict[str, int]] = {}
         self.last: dict[str, dict[str, int]] = {}
+        # (seconds since tick 0, VmRSS KiB) per node: tells a plateau from a leak
+        self.series: dict[str, list[tuple[float, int]]] = {}
+        self.t0 = 0.0
         self.started = threading.Event()
         self.stopped = threading.Event()
         self.lock = threading.Lock()
@@ -110,6 +128,7 @@ class Observer:
 
     def on_tick(self, _sample) -> None:
         if not self.started.is_set():
+            self.t0 = time.monotonic()
             self.started.set()
             self.sample()
 
@@ -126,6 +145,9 @@ class Observer:
             with self.lock:
                 self.first.setdefault(node, st)
                 self.last[node] = st
+                self.series.setdefault(node, []).append(
+                    (round(time.monotonic() - self.t0, 2), st.get("VmRSS", 0))
+                )
 
     def sampler(self, done: threading.Event) -> None:
         self.started.wait()
@@ -310,13 +332,42 @@ def run(args: argparse.Namespace) -> dict:
             "start": obs.first[node].get("VmRSS"),
             "end": obs.last[node].get("VmRSS"),
             "peak": obs.last[node].get("VmHWM"),
+            # anonymous memory (heap, stacks) vs file-backed (shared libraries loaded late)
+            "anon_start": obs.first[node].get("RssAnon"),
+            "anon_end": obs.last[node].get("RssAnon"),
+            "file_start": obs.first[node].get("RssFile"),
+            "file_end": obs.last[node].get("RssFile"),
             "pid": obs.pids.get(node),
+            "series": obs.series.get(node, []),
         }
         for node in sorted(obs.first)
     }
+    result["rss_bound_mib"] = args.rss_bound
+    result["rss_over_bound"] = sorted(
+        node
+        for node, r in result["rss_kib"].items()
+        if r["start"] and r["end"] and (r["end"] - r["start"]) / 1024 > args.rss_bound
+    )
     if tmp is not None:
         tmp.cleanup()
     return result
+
+
+def _quarters(series: list) -> list[int | None]:
+    """VmRSS of the last sample at or before 1/4, 1/2 and 3/4 of the series' time span."""
+    if len(series) < 2:
+        return [None, None, None]
+    span = series[-1][0]
+    out: list[int | None] = []
+    for f in (0.25, 0.5, 0.75):
+        before = [rss for t, rss in series if t <= f * span]
+        out.append(before[-1] if before else None)
+    return out
+
+
+def _delta(r: dict, kind: str) -> str:
+    a, b = r.get(f"{kind}_start"), r.get(f"{kind}_end")
+    return f"{(b - a) / 1024:+.1f}" if a is not None and b is not None else "-"
 
 
 def report(res: dict) -> str:
@@ -358,13 +409,28 @@ def report(res: dict) -> str:
             f"{res['states_after_tick_end']}; messages recorded {res['messages']}"
             f"{' (recording truncated)' if res['recording_truncated'] else ''}"
         )
-    lines.append(f"{'process':<20} {'RSS start MiB':>14} {'RSS end MiB':>12} {'peak MiB':>9}")
+
+    def mib(v):
+        return f"{v / 1024:.1f}" if v else "-"
+
+    # RSS at each quarter of the run as well: a plateau and a leak end alike
+    lines.append(
+        f"{'process':<20} {'RSS start MiB':>14} {'1/4':>7} {'1/2':>7} {'3/4':>7} "
+        f"{'RSS end MiB':>12} {'peak MiB':>9} {'anon +':>7} {'file +':>7}"
+    )
     for node, r in res["rss_kib"].items():
-
-        def mib(v):
-            return f"{v / 1024:.1f}" if v else "-"
-
-        lines.append(f"{node:<20} {mib(r['start']):>14} {mib(r['end']):>12} {mib(r['peak']):>9}")
+        q = [mib(v) for v in _quarters(r.get("series", []))]
+        lines.append(
+            f"{node:<20} {mib(r['start']):>14} {q[0]:>7} {q[1]:>7} {q[2]:>7} "
+            f"{mib(r['end']):>12} {mib(r['peak']):>9} "
+            f"{_delta(r, 'anon'):>7} {_delta(r, 'file'):>7}"
+        )
+    if "rss_bound_mib" in res:
+        over = res["rss_over_bound"]
+        lines.append(
+            f"RSS growth bound +{res['rss_bound_mib']:g} MiB per process: "
+            + (f"EXCEEDED by {', '.join(over)}" if over else "held by every process")
+        )
     return "\n".join(lines)
 
 
@@ -377,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
     print(report(res))
     if args.json:
         args.json.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
-    return 0 if res["returncode"] == 0 else 1
+    return 0 if res["returncode"] == 0 and not res.get("rss_over_bound") else 1
 
 
 if __name__ == "__main__":
