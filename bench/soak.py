@@ -2,7 +2,8 @@
 
 ``python -m bench soak [--ticks N] [--tick-period S]`` (or ``python -m bench.soak``).
 
-The run is ``ncs.launcher.launch`` of scenarios/round-robin.toml in real time, the launcher's
+The run is ``ncs.launcher.launch`` of scenarios/soak.toml (round-robin over three loops whose
+plants stay finite on fallback inputs; ``--scenario`` for another) in real time, the launcher's
 hub on a loopback port this benchmark connects an observer session to. The observer learns
 every node's pid from its ``NodeStatus`` and samples ``VmRSS`` (and ``VmHWM``, the peak) from
 ``/proc/<pid>/status`` at the first tick and then every ``--sample-period`` seconds until the
@@ -41,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SCENARIO = ROOT / "scenarios" / "round-robin.toml"
+DEFAULT_SCENARIO = ROOT / "scenarios" / "soak.toml"
 # The stated bound on memory growth per process over a soak (RSS at the end minus RSS at
 # tick 0). Measured: at most +12.6 MiB at 1 kHz (overloaded: every tick misses here) and
 # +3 MiB at rates that hold; the growth comes in the first seconds, then RSS stays flat.

@@ -410,3 +410,24 @@ def test_a_controller_behind_answers_only_the_newest_measurement_of_each_loop():
     ev = skipped_event(a0, 6)
     assert ev.kind == ChannelEventKind.SKIPPED_MEASUREMENT and (ev.t, ev.loop) == (0, 0)
     assert "t=6" in ev.detail
+
+
+def test_the_soak_plants_stay_finite_on_fallback_inputs_where_the_reference_plant_overflows():
+    """Why scenarios/soak.toml exists: a real-time soak that misses its deadlines leaves the
+    plants on fallback inputs; the reference plant (a pole at 1.5) then overflows to inf and
+    the controllers would solve from inf for the rest of the run."""
+    from plant_node.core import PlantLoop
+
+    def open_loop_max(path: Path, ticks: int) -> float:
+        s = sc.load(path)
+        worst = 0.0
+        for lp in s.loops:
+            plant = PlantLoop(lp, seed=s.run.seed)
+            for t in range(ticks):
+                state, _ = plant.apply(t, (), 0)
+                worst = max(worst, float(np.max(np.abs(state.x))))
+        return worst
+
+    assert open_loop_max(ROUND_ROBIN, 2_000) == math.inf
+    soak = open_loop_max(ROOT / "scenarios" / "soak.toml", 20_000)
+    assert math.isfinite(soak) and soak < 100, soak
