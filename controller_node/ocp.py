@@ -217,6 +217,13 @@ class Ocp:
         """
         p = np.concatenate([np.asarray(xi, float).reshape(-1), [bound, float(t)]])
         t_start = time.perf_counter_ns()
+        x0 = p[: self.n]
+        with np.errstate(over="ignore", invalid="ignore"):
+            hopeless = not np.isfinite(x0 @ x0)
+        if hopeless:
+            # a diverged state (inf, nan, or |x| past ~1e154, where V overflows): no solver
+            # can do anything with it, and CasADi would log a warning per function call
+            return self._failed(p, t_start)
         w0 = self._initial(warm)
         used, iters, ev = "sqp", 0, None
         if self._sqp is not None:
@@ -255,6 +262,19 @@ class Ocp:
             slack=ev.slack,
             problem=self.problem,
             solver=used,
+            trajectory=self._states(p),
+        )
+
+    def _failed(self, p: np.ndarray, t_start: int) -> OcpSolution:
+        return OcpSolution(
+            u=np.full((self.H, self.m), np.nan),
+            cost=math.nan,
+            status=SolveStatus.SOLVER_FAILED,
+            iterations=0,
+            solve_time_ns=time.perf_counter_ns() - t_start,
+            slack=-math.inf if self.contraction else math.inf,
+            problem=self.problem,
+            solver="none",
             trajectory=self._states(p),
         )
 

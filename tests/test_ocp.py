@@ -190,3 +190,16 @@ M = 3
 """).loops[0]
     x = np.array([0.3, -1.2, 2.0])
     assert float(make_V(lv)(x)) == pytest.approx(float(make_V(lp)(x)))
+
+
+@pytest.mark.parametrize("x0", [[math.inf, 0, 0], [math.nan, 1, 1], [1e200, 0, 0]])
+def test_a_diverged_state_fails_at_once_without_calling_the_solver(x0, capfd):
+    """From inf, nan or a state whose V overflows, CasADi logged a warning per function
+    evaluation (18 414 lines in a 3000-tick run whose loops diverged) and took ~3 ms."""
+    ocp = make_ocp(3, contraction=True)
+    sol = ocp.solve(np.array(x0), bound=1.0)
+    assert sol.status == SolveStatus.SOLVER_FAILED and not sol.ok
+    assert sol.iterations == 0 and sol.solver == "none" and np.isnan(sol.u).all()
+    assert "CasADi" not in "".join(capfd.readouterr())
+    # the same call from a normal state still solves
+    assert ocp.solve(X0, bound=10.0).ok
