@@ -60,6 +60,8 @@ key                                meaning
 ``.stale_sequences``               ChannelEvent ``STALE_SEQUENCE`` of the loop
 ``.skipped_measurements``          ChannelEvent ``SKIPPED_MEASUREMENT`` of the loop (real
                                    time: the controller was behind and answered a newer one)
+``.diverged_at``                   first tick whose state is not finite (the plant's
+                                   ChannelEvent ``DIVERGED``), ``null`` if none
 ``.underruns``                     PlantState with source ``FALLBACK_ZERO`` or
                                    ``FALLBACK_HOLD`` (split in ``.fallback_zero``,
                                    ``.fallback_hold``)
@@ -659,6 +661,13 @@ def parse_window(text: str) -> tuple[int | None, int | None]:
     return start, end
 
 
+def _diverged_at(ev: Any, mine: np.ndarray) -> int | None:
+    """The first tick whose state is not finite: the plant's DIVERGED event is logged at the
+    tick whose step produced it."""
+    sel = mine & (ev.kind == ChannelEventKind.DIVERGED)
+    return int(ev.t[sel].min()) + 1 if sel.any() else None
+
+
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
@@ -699,6 +708,7 @@ def loop_summary(
         "delayed": kinds.get(int(ChannelEventKind.DELAY), 0),
         "stale_sequences": kinds.get(int(ChannelEventKind.STALE_SEQUENCE), 0),
         "skipped_measurements": kinds.get(int(ChannelEventKind.SKIPPED_MEASUREMENT), 0),
+        "diverged_at": _diverged_at(ev, mine),
         "underruns": int(np.isin(st.source, _FALLBACKS).sum()),
         "fallback_zero": int(np.sum(st.source == InputSource.FALLBACK_ZERO)),
         "fallback_hold": int(np.sum(st.source == InputSource.FALLBACK_HOLD)),
@@ -918,6 +928,8 @@ def format_text(report: dict[str, Any]) -> str:
             f"  cost         sum V(x(t)) = {lp['cost']:.6g} ({lp['cost_in_window']:.6g} over "
             f"the window); final V = {_g(lp['final_v'])} at t = {_g(lp['final_tick'], 'd')}",
         ]
+        if lp["diverged_at"] is not None:
+            lines.append(f"  DIVERGED     the state is not finite from t = {lp['diverged_at']} on")
         if realtime or lp["deadline_misses"]:
             lines.append(
                 f"  deadlines    {lp['deadline_misses']} missed; lateness "

@@ -82,12 +82,14 @@ _EVENT_STYLE: dict[m.ChannelEventKind, tuple[str, tuple[int, int, int], float]] 
     m.ChannelEventKind.PROTOCOL_ERROR: ("plus", (227, 119, 194), 6.0),
     m.ChannelEventKind.STALE_SEQUENCE: ("down", (140, 86, 75), 5.0),
     m.ChannelEventKind.SKIPPED_MEASUREMENT: ("left", (188, 189, 34), 5.0),
+    m.ChannelEventKind.DIVERGED: ("cross", (0, 0, 0), 9.0),
 }
 _WARN_EVENTS = {
     m.ChannelEventKind.DROP,
     m.ChannelEventKind.DEADLINE_MISS,
     m.ChannelEventKind.PROTOCOL_ERROR,
     m.ChannelEventKind.BUFFER_UNDERRUN,
+    m.ChannelEventKind.DIVERGED,
 }
 
 

@@ -6,6 +6,7 @@ simulation calls directly, so both produce the same numbers.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 
 import numpy as np
@@ -25,6 +26,8 @@ from schemas.messages import (
 )
 from schemas.scenario import LoopSpec
 
+log = logging.getLogger(__name__)
+
 NOISE_STREAM = 1  # rng stream id of plant noise (see plant_rng)
 
 
@@ -39,6 +42,7 @@ class PlantLoop:
         self.sim = PlantSim(compile_model(loop.plant), loop.x0, plant_rng(seed, loop.index))
         self.buffer = SequenceBuffer(loop.m, underrun=loop.underrun)
         self.V = NumericFunction(make_V(loop))
+        self.diverged_at: int | None = None  # first t with a non-finite x(t)
 
     @property
     def x(self) -> np.ndarray:
@@ -95,7 +99,20 @@ class PlantLoop:
             seq_status=seq.status if from_buffer else SolveStatus.UNSPECIFIED,
         )
         self.sim.step(u, t)
+        if self.diverged_at is None and not np.all(np.isfinite(self.sim.x)):
+            # nothing after this is a trajectory any more: say so once, where it happened
+            self.diverged_at = t + 1
+            detail = (
+                f"x({t + 1}) = {_fmt(self.sim.x)} is not finite: the loop diverged "
+                f"(x({t}) = {_fmt(x)}, u({t}) = {_fmt(u)})"
+            )
+            log.warning("loop %s: %s", self.loop.name, detail)
+            events.append(self._event(t, stamp_ns, ChannelEventKind.DIVERGED, detail))
         return state, events
 
     def _event(self, t: int, stamp_ns: int, kind: ChannelEventKind, detail: str) -> ChannelEvent:
         return ChannelEvent(t=t, stamp_ns=stamp_ns, loop=self.loop.index, kind=kind, detail=detail)
+
+
+def _fmt(v) -> str:
+    return "[" + ", ".join(f"{float(a):.6g}" for a in v) + "]"

@@ -98,6 +98,7 @@ class ChannelEventKind(enum.IntEnum):
     PROTOCOL_ERROR = 7
     STALE_SEQUENCE = 8  # older than the buffer, discarded
     SKIPPED_MEASUREMENT = 9  # a controller behind real time answered a newer one instead
+    DIVERGED = 10  # the plant's state overflowed to inf or became nan (once per loop)
 
 
 class NodeState(enum.IntEnum):

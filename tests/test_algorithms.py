@@ -431,3 +431,65 @@ def test_the_soak_plants_stay_finite_on_fallback_inputs_where_the_reference_plan
     assert open_loop_max(ROUND_ROBIN, 2_000) == math.inf
     soak = open_loop_max(ROOT / "scenarios" / "soak.toml", 20_000)
     assert math.isfinite(soak) and soak < 100, soak
+
+
+DIVERGING = """
+[run]
+ticks = 40
+seed = 2
+[channel]
+schedule = "round-robin"
+capacity = 1
+drop_probability = 0.95
+[models.wild]
+kind = "linear"
+A = [[1e40]]
+B = [[1.0]]
+[[loops]]
+name = "wild"
+model = "wild"
+x0 = [1.0]
+P = [[1.0]]
+c = 0.5
+algorithm = 1
+M = 1
+[[loops]]
+name = "calm"
+model = "wild"
+x0 = [0.0]
+P = [[1.0]]
+c = 0.5
+algorithm = 1
+M = 1
+"""
+
+
+def test_a_loop_whose_state_overflows_is_reported_once_where_it_diverged(tmp_path):
+    """A plant state that overflows to inf (an unstable plant whose sequences are dropped)
+    is a DIVERGED channel event at the tick whose step produced it, once, and ``ncs
+    inspect`` names the first tick whose state is not finite; the run goes on (a sweep
+    wants the verdict, not a crash) and the loop that stays at 0 is untouched."""
+    from ncs.inspect import inspect_recording
+    from ncs.recording import simulation_writer
+
+    scen = sc.loads(DIVERGING)
+    writer, emit = simulation_writer(tmp_path / "d.mcap", scen, ticks=40, run_id="d")
+    events: list = []
+
+    def keep(key, msg) -> None:
+        if key.endswith("/channel/event"):
+            events.append(msg)
+        emit(key, msg)
+
+    res = simulate(scen, emit=keep, run_id="d")
+    writer.close()
+    div = [e for e in events if e.kind == ChannelEventKind.DIVERGED]
+    assert [e.loop for e in div] == [0], div  # once, for "wild" only
+    xs = [s.x[0] for s in res.loops["wild"].states]
+    first_bad = next(i for i, x in enumerate(xs) if not math.isfinite(x))
+    assert div[0].t == first_bad - 1 and "not finite" in div[0].detail
+    assert all(s.x == (0.0,) for s in res.loops["calm"].states)
+    rep = inspect_recording(tmp_path / "d.mcap")
+    assert rep["loops"]["wild"]["diverged_at"] == first_bad
+    assert rep["loops"]["calm"]["diverged_at"] is None
+    assert rep["channel"]["events"]["DIVERGED"] == 1

@@ -594,3 +594,20 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
         if isinstance(m, NodeStatus) and m.role == "controller" and m.state == NodeState.DONE
     ]
     assert finals and finals[-1].protocol_errors >= 1  # the controller rejected them too
+
+
+def test_a_diverging_loop_over_the_bus_is_reported_as_in_process(tmp_path):
+    """The plant process logs the DIVERGED event of a loop whose state overflows, the run
+    goes on to the end, and the recording is the in-process one (the controller fails at
+    once from a non-finite measurement, with no solver call)."""
+    from test_algorithms import DIVERGING
+
+    from ncs.inspect import inspect_recording
+
+    path = tmp_path / "diverging.toml"
+    path.write_text(DIVERGING)
+    rep = run(path, tmp_path / "d.mcap", group=True)
+    div = [m for _, m in messages(rep.out, "/channel/event") if m.kind == ChannelEventKind.DIVERGED]
+    assert [(e.loop, e.t) for e in div] == [(0, div[0].t)] and 0 < div[0].t < 39
+    assert inspect_recording(rep.out)["loops"]["wild"]["diverged_at"] == div[0].t + 1
+    assert export_csv(rep.out) == simulate_csv(path)
