@@ -435,12 +435,19 @@ def test_a_killed_launcher_leaves_no_orphans_and_a_final_recording(tmp_path):
 def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path):
     """At 10 kHz no controller keeps up: it answers the newest measurement waiting and logs
     the older ones as SKIPPED_MEASUREMENT, never both for one tick, and nothing is lost."""
-    path = scenario_file(
-        tmp_path,
-        '[run]\nticks = 2000\nseed = 3\n[channel]\nschedule = "all"\n',
-        [{"name": "fast", "alg": 2, "M": 3}],
+    # the plant of scenarios/soak.toml: open-loop stable, so the missed ticks' fallbacks
+    # never make it diverge (from a non-finite state the controller answers at once and
+    # would keep up after all)
+    chain = "[[0.9, 1.0, 0.0], [0.0, 0.9, 1.0], [0.0, 0.0, 0.9]]"
+    head = (
+        '[run]\nticks = 2000\nseed = 3\n[channel]\nschedule = "all"\n'
+        f'[models.chain]\nkind = "linear"\nA = {chain}\nB = [[0.0], [0.0], [1.0]]\n'
     )
+    path = scenario_file(tmp_path, head, [{"name": "fast", "alg": 2, "M": 3}])
+    path.write_text(path.read_text().replace('model = "reference"', 'model = "chain"'))
     rep = run(path, tmp_path / "fast.mcap", mode="realtime", tick_period=0.0001)
+    states = [m for _, m in messages(rep.out, "/loop/fast/state")]
+    assert all(np.isfinite(s.x).all() for s in states)
     assert open_recording(rep.out).metadata()["recorder"]["count_check"] == "ok"
     events = [m for _, m in messages(rep.out, "/channel/event")]
     skipped = {e.t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT}
