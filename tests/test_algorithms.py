@@ -433,6 +433,24 @@ def test_the_soak_plants_stay_finite_on_fallback_inputs_where_the_reference_plan
     assert math.isfinite(soak) and soak < 100, soak
 
 
+def test_the_soak_loops_stay_bounded_when_sequences_come_late_or_not_at_all():
+    """Closed loop through a channel that delays half the sequences by a tick and drops 30 %
+    (what an overloaded real-time run does to them): the soak's boxed input keeps its
+    stable plants bounded (without the box they reached |x| ~ 1e19 in 5000 ticks)."""
+    text = (ROOT / "scenarios" / "soak.toml").read_text()
+    text = text.replace(
+        "capacity = 1\n",
+        "capacity = 1\ndelay_probability = 0.5\ndelay_ticks = 1\ndrop_probability = 0.3\n",
+    )
+    scen = sc.loads(text)
+    assert scen.channel.drop_probability == 0.3 and all(lp.u_max == (1.0,) for lp in scen.loops)
+    res = simulate(scen, ticks=900)
+    for name, lr in res.loops.items():
+        worst = max(float(np.max(np.abs(s.x))) for s in lr.states)
+        assert worst < 1e3, (name, worst)
+        assert lr.underruns > 100  # the channel did hurt
+
+
 DIVERGING = """
 [run]
 ticks = 40
