@@ -13,7 +13,9 @@ Clock modes (one ``Clock`` object):
 * realtime: tick ``t`` starts at ``t * tick_period``; replies must arrive
   within ``deadline_fraction`` of the period. A late reply is a deadline miss
   (counted, logged as a channel event with its lateness) and is delivered with
-  the next ``Apply``; the plant keeps applying its buffer meanwhile.
+  the next ``Apply``; the plant keeps applying its buffer meanwhile. A reply
+  that has not come ``GIVE_UP_S`` (1 s) after its tick never arrived: one miss,
+  logged then; should it come after all, it is dropped.
 
 Liveliness: before tick 0 every loop's plant and controller and the recorder
 must be alive; a token that vanishes mid-run ends the run with an error that
@@ -24,7 +26,9 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import time
+from collections import deque
 from dataclasses import dataclass
 
 from ncs.net import add_network_flags
@@ -43,6 +47,8 @@ from schemas.messages import (
 )
 
 log = logging.getLogger(__name__)
+
+GIVE_UP_S = 1.0  # real time: a reply this late after its tick is taken as never arriving
 
 
 @dataclass
@@ -114,6 +120,13 @@ class SchedulerRun:
         self.misses = 0
         self.late: list[ControllerReply] = []  # replies after their deadline, sent next tick
         self.overdue: set[tuple[int, int]] = set()  # (loop, t) whose reply missed its deadline
+        self.overdue_order: deque[tuple[int, int]] = deque()  # the same, oldest grant first
+        # real time: a reply not in GIVE_UP_S after its tick never arrived; one that comes
+        # even later (its grant at or before this tick) is dropped, its miss counted already
+        self.given_up_to = -1
+        self.give_up_ticks = (
+            max(1, math.ceil(GIVE_UP_S * 1e9 / clock.period_ns)) if clock.realtime else 0
+        )
         self.states: dict[int, set[int]] = {}  # tick -> loops whose PlantState arrived
         self.closed = -1  # real time: the last tick whose states were collected
         node.subscribe(keys.every_loop(run_id, "reply"), ControllerReply)
@@ -154,6 +167,9 @@ class SchedulerRun:
 
     def _late_reply(self, msg: ControllerReply) -> None:
         """A reply after its grant's deadline: one miss with its lateness, sent next tick."""
+        if msg.t <= self.given_up_to and (msg.loop, msg.t) not in self.overdue:
+            log.debug("dropped the reply of loop %d to t=%d: given up", msg.loop, msg.t)
+            return
         self.overdue.discard((msg.loop, msg.t))
         self.misses += 1
         lateness = self.node.arrived_ns - self.clock.reply_deadline_ns(msg.t)
@@ -192,7 +208,9 @@ class SchedulerRun:
                         f"{self.reply_timeout_s:.0f} s (nor, then, a measurement from "
                         f"plant/{name})"
                     )
-                self.overdue |= {(i, t) for i in waiting}  # counted when (if) they arrive
+                for i in sorted(waiting):  # counted when they arrive, or when given up
+                    self.overdue.add((i, t))
+                    self.overdue_order.append((i, t))
                 break
             msg = item[1]
             if isinstance(msg, ControllerReply):
@@ -212,6 +230,24 @@ class SchedulerRun:
             elif isinstance(msg, PlantState):
                 self._state(msg)
         return replies
+
+    def give_up(self, before: int) -> None:
+        """Every reply still missing to a grant before tick ``before`` never arrived: one
+        miss each, now (not all at the end of the run, and the set stays small)."""
+        while self.overdue_order and self.overdue_order[0][1] < before:
+            loop, t = self.overdue_order.popleft()
+            self.given_up_to = max(self.given_up_to, t)
+            if (loop, t) in self.overdue:
+                self.overdue.discard((loop, t))
+                self._never_arrived(loop, t, f"not within {GIVE_UP_S:g} s")
+
+    def _never_arrived(self, loop: int, t: int, why: str) -> None:
+        self.misses += 1
+        self._event(
+            loop,
+            ChannelEventKind.DEADLINE_MISS,
+            f"reply of loop {loop} to the grant at t={t} never arrived ({why})",
+        )
 
     def _state(self, msg: PlantState) -> None:
         if msg.t > self.closed:  # a state after its tick was closed is a miss already counted
@@ -259,6 +295,8 @@ class SchedulerRun:
         self.node.publish(self.k_tick, tick)
         for ev in evs:
             self.node.publish(self.k_event, ev)
+        if self.clock.realtime:
+            self.give_up(t - self.give_up_ticks)
         late, self.late = self.late, []
         replies = self.collect_replies(tick.granted)
         events: list = []  # the channel's events go out after the Apply the plants wait for
@@ -302,13 +340,8 @@ class SchedulerRun:
             reason, detail = "interrupted", f"stopped by signal at t={self.t}"
         except RunError as exc:
             reason, detail = "failed", str(exc)
-        for loop, t in sorted(self.overdue):  # never arrived
-            self.misses += 1
-            self._event(
-                loop,
-                ChannelEventKind.DEADLINE_MISS,
-                f"reply of loop {loop} to the grant at t={t} never arrived",
-            )
+        for loop, t in sorted(self.overdue):
+            self._never_arrived(loop, t, "by the end of the run")
         done = self.t + 1 if reason == "completed" else self.t
         self.node.publish(
             keys.run_stop(self.run_id),

@@ -459,6 +459,38 @@ def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path)
     assert replied == sorted(replied) and len(set(replied)) == len(replied)
 
 
+def test_a_reply_that_does_not_come_within_a_second_is_a_miss_then_and_only_once(tmp_path):
+    """Real time: a grant whose reply has not come GIVE_UP_S after its tick is one "never
+    arrived" miss, logged at that tick (not all at the end of the run: the scheduler kept
+    every one of them until then); a reply that comes later still is not counted again."""
+    import re
+
+    from scheduler.node import GIVE_UP_S
+
+    period = 0.0001
+    horizon = round(GIVE_UP_S / period)
+    chain = "[[0.9, 1.0, 0.0], [0.0, 0.9, 1.0], [0.0, 0.0, 0.9]]"
+    head = (
+        f'[run]\nticks = {horizon + 4000}\nseed = 3\n[channel]\nschedule = "all"\n'
+        f'[models.chain]\nkind = "linear"\nA = {chain}\nB = [[0.0], [0.0], [1.0]]\n'
+    )
+    path = scenario_file(tmp_path, head, [{"name": "fast", "alg": 2, "M": 3}])
+    path.write_text(path.read_text().replace('model = "reference"', 'model = "chain"'))
+    rep = run(path, tmp_path / "giveup.mcap", mode="realtime", tick_period=period)
+    events = [m for _, m in messages(rep.out, "/channel/event")]
+    misses = [e for e in events if e.kind == ChannelEventKind.DEADLINE_MISS]
+    grant = re.compile(r"reply of loop 0 to the grant at t=(\d+)")
+    per_grant = Counter(int(m.group(1)) for e in misses if (m := grant.search(e.detail)))
+    assert per_grant and max(per_grant.values()) == 1  # one miss per grant at most
+    given_up = [e for e in misses if "never arrived (not within" in e.detail]
+    assert given_up, "no reply was given up"
+    for e in given_up:
+        assert e.t - int(grant.search(e.detail).group(1)) >= horizon
+    assert len({e.t for e in given_up}) > 1  # logged as they are given up, not all at the end
+    skipped = {e.t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT}
+    assert skipped and skipped <= set(per_grant)  # every unanswered grant is one miss
+
+
 def test_a_plant_applies_the_ticks_a_runstop_overtook(tmp_path):
     """A RunStop can reach a plant before the last Apply (another key, maybe another route:
     seen once as 3 of 360 states missing from an export while the count check passed). The
