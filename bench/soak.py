@@ -44,8 +44,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = ROOT / "scenarios" / "soak.toml"
 # The stated bound on memory growth per process over a soak (RSS at the end minus RSS at
-# tick 0). Measured: at most +12.6 MiB at 1 kHz (overloaded: every tick misses here) and
-# +3 MiB at rates that hold; the growth comes in the first seconds, then RSS stays flat.
+# tick 0). Measured: at most +15.5 MiB in seven runs at 1 kHz (overloaded: every tick
+# misses here), +8 at 100 Hz; the growth comes in the first seconds, then RSS stays flat.
+# The recorder's share is bounded by construction: its FIFO pins at most 128 receive
+# batches of 64 KiB (8 MiB), plus one 1 MiB MCAP chunk and its zstd buffers.
 RSS_BOUND_MIB = 16.0
 
 
