@@ -16,6 +16,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from ncs.launcher import launch
 from ncs.mcapio import open_recording
 from ncs.simulate import simulate
@@ -39,6 +41,13 @@ M = 10
 def add_arguments(p) -> None:
     p.add_argument("--ticks", type=int, default=2000, help="ticks for (b) and (c) (2000)")
     p.add_argument("--loops", default="1,8,32", help="loop counts for (c) (1,8,32)")
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=3,
+        help="(a): simulate / bus / bus --group rounds, one after the other; the ratios "
+        "are taken within each round and the median reported (3)",
+    )
 
 
 def trivial_scenario(n_loops: int, ticks: int) -> sc.Scenario:
@@ -83,16 +92,34 @@ def _bus(scenario: sc.Scenario, out: Path, *, group: bool) -> dict:
 def run(args) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="ncs-bench-bus-"))
     paper = sc.load(ROOT / "scenarios" / "paper.toml")
-    sim = simulate(paper)
-    bus = _bus(paper, tmp / "paper.mcap", group=False)
-    bus_g = _bus(paper, tmp / "paper-group.mcap", group=True)
+    simulate(paper)  # the first simulation in a process is slower (~126 against ~95 ms)
+    # The machine's speed drifts by 1.5x within a minute: each round puts the in-process
+    # loop and the two bus runs side by side, and the ratio is taken within the round.
+    rounds = []
+    for i in range(max(1, args.repeat)):
+        sim_s = simulate(paper).wall_ns / 1e9
+        bus = _bus(paper, tmp / f"paper-{i}.mcap", group=False)
+        bus_g = _bus(paper, tmp / f"paper-group-{i}.mcap", group=True)
+        rounds.append(
+            {
+                "simulate_loop_s": sim_s,
+                "bus": bus,
+                "bus_group": bus_g,
+                "ratio_bus_over_simulate": bus["ticking_s"] / sim_s,
+                "ratio_group_over_simulate": bus_g["ticking_s"] / sim_s,
+            }
+        )
+    mid = sorted(rounds, key=lambda r: r["ratio_group_over_simulate"])[len(rounds) // 2]
     out = {
         "paper": {
-            "simulate_loop_s": sim.wall_ns / 1e9,
-            "bus": bus,
-            "bus_group": bus_g,
-            "ratio_bus_over_simulate": bus["ticking_s"] / (sim.wall_ns / 1e9),
-            "ratio_group_over_simulate": bus_g["ticking_s"] / (sim.wall_ns / 1e9),
+            **mid,  # the round with the median --group ratio
+            "ratio_bus_over_simulate": float(
+                np.median([r["ratio_bus_over_simulate"] for r in rounds])
+            ),
+            "ratio_group_over_simulate": float(
+                np.median([r["ratio_group_over_simulate"] for r in rounds])
+            ),
+            "rounds": rounds,
             "target_ratio": 1.3,
         },
         "scaling": {},
@@ -117,13 +144,21 @@ def run(args) -> dict:
 def report(res: dict) -> str:
     p = res["paper"]
     lines = [
-        "paper.toml, lockstep, 6 loops x 60 ticks",
+        f"paper.toml, lockstep, 6 loops x 60 ticks; the round with the median ratio of "
+        f"{len(p['rounds'])}",
         f"  simulate (in-process loop)     {p['simulate_loop_s'] * 1e3:8.0f} ms",
         f"  ncs run, 12 node processes     {p['bus']['ticking_s'] * 1e3:8.0f} ms ticking, "
         f"start-up {p['bus']['startup_s']:.2f} s  ratio {p['ratio_bus_over_simulate']:.2f}",
         f"  ncs run --group (2 nodes)      {p['bus_group']['ticking_s'] * 1e3:8.0f} ms ticking, "
         f"start-up {p['bus_group']['startup_s']:.2f} s  ratio "
         f"{p['ratio_group_over_simulate']:.2f}   (target <= {p['target_ratio']})",
+        "  ratios by round: --group "
+        + ", ".join(f"{r['ratio_group_over_simulate']:.2f}" for r in p["rounds"])
+        + "; 12 processes "
+        + ", ".join(f"{r['ratio_bus_over_simulate']:.2f}" for r in p["rounds"])
+        + "; simulate "
+        + ", ".join(f"{r['simulate_loop_s'] * 1e3:.0f}" for r in p["rounds"])
+        + " ms",
         "",
         "trivial loops (scalar plant, Algorithm 1, M = 10), --group, lockstep",
         f"  {'loops':>5} {'bus ticks/s':>12} {'us/loop/tick':>13} {'sim ticks/s':>12}",
