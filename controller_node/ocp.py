@@ -217,10 +217,9 @@ class Ocp:
         """
         p = np.concatenate([np.asarray(xi, float).reshape(-1), [bound, float(t)]])
         t_start = time.perf_counter_ns()
-        x0 = p[: self.n]
-        with np.errstate(over="ignore", invalid="ignore"):
-            hopeless = not np.isfinite(x0 @ x0)
-        if hopeless:
+        # x'x in Python floats: overflow gives inf without numpy's warning machinery (a
+        # third of the cost), and the check runs on every solve
+        if not math.isfinite(sum(v * v for v in p[: self.n].tolist())):
             # a diverged state (inf, nan, or |x| past ~1e154, where V overflows): no solver
             # can do anything with it, and CasADi would log a warning per function call
             return self._failed(p, t_start)

@@ -42,7 +42,7 @@ from schemas.messages import (
 log = logging.getLogger(__name__)
 
 
-LINGER_TIMEOUT_S = 5.0
+LINGER_TIMEOUT_S = 5.0  # a node waits this long at most for the recorder's final status
 IDLE_TIMEOUT_S = 120.0  # a plant or controller that hears nothing this long stops
 READY_PREFIX = "ready/"  # alive/ready/<node>: the node has seen every other node of the run
 
@@ -50,10 +50,7 @@ READY_PREFIX = "ready/"  # alive/ready/<node>: the node has seen every other nod
 def run_nodes(scenario: sc.Scenario) -> set[str]:
     """Every node a run needs: scheduler, recorder, a plant and a controller per loop."""
     loops = {f"{role}/{lp.name}" for lp in scenario.loops for role in ("plant", "controller")}
-    return {
-        "scheduler",
-        "recorder",
-    } | loops  # a node waits this long at most for the recorder's final status
+    return {"scheduler", "recorder"} | loops
 
 
 class Stop(Exception):
