@@ -420,3 +420,27 @@ def test_new_run_id() -> None:
     for run_id in ids:
         assert re.fullmatch(r"r\d{14}-[0-9a-f]{6}", run_id)
         assert keys.check_run_id(run_id) == run_id
+
+
+def test_generated_files_are_what_the_proto_makes() -> None:
+    """schemas/messages_pb2.py and schemas/messages_types.py are regenerated from the .proto
+    (protoc from grpcio-tools) and compared with the checked-in files: nothing is hand-edited,
+    and the proto is the one definition."""
+    from schemas import codegen
+
+    for path, text in codegen.outputs().items():
+        assert path.read_text() == text, f"{path.name} is stale: run make proto"
+
+
+def test_proto_file_is_documented() -> None:
+    """Every message and enum of the contract has a comment in the .proto (its docs)."""
+    from schemas import codegen
+
+    fdp = codegen.descriptor_with_comments()
+    documented = {
+        tuple(loc.path) for loc in fdp.source_code_info.location if loc.leading_comments.strip()
+    }
+    for i, msg in enumerate(fdp.message_type):
+        assert (4, i) in documented, msg.name
+    for i, enum in enumerate(fdp.enum_type):
+        assert (5, i) in documented, enum.name

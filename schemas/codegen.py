@@ -1,0 +1,396 @@
+"""Generate the Python side of the wire contract from ``schemas/proto/ncs/v1/messages.proto``.
+
+Two files are generated and checked in; ``python -m schemas.codegen`` (``make proto``)
+rewrites both, ``python -m schemas.codegen --check`` fails if either differs from what this
+generator makes (tests/test_messages.py runs it):
+
+* ``schemas/messages_pb2.py``: protoc's output (``grpcio-tools`` ships protoc), the protobuf
+  classes and the file descriptor that MCAP recordings carry;
+* ``schemas/messages_types.py``: for every proto message a frozen, slotted, keyword-only
+  dataclass with the same fields in the same order (``repeated`` -> tuple, ``map`` -> dict,
+  enums -> :class:`enum.IntEnum` with the value prefix dropped, a message -> the dataclass
+  or None), proto3 defaults, and a pair of converters to and from the protobuf class written
+  out field by field (no reflection at run time). The proto's comments become docstrings.
+
+Semantic rules that a ``.proto`` cannot state (an enum that must not be UNSPECIFIED, a
+``SEQUENCE`` reply that must carry a sequence, ``len(u)`` a multiple of ``m``) and helper
+methods live in :mod:`schemas.rules`: a generated class ``X`` derives from
+``rules.XRules`` when that exists and calls its ``_check()`` after construction.
+
+Only the standard library and protobuf are needed to generate the dataclasses; protoc
+(grpcio-tools) is needed to regenerate ``messages_pb2.py`` and the comments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+PROTO_ROOT = HERE / "proto"
+PROTO_FILE = "ncs/v1/messages.proto"
+PB2_OUT = HERE / "messages_pb2.py"
+TYPES_OUT = HERE / "messages_types.py"
+PB2_MODULE = "schemas.messages_pb2"
+
+_SCALARS = {  # FieldDescriptorProto.Type -> (python type, default)
+    1: ("float", "0.0"),  # double
+    2: ("float", "0.0"),  # float
+    3: ("int", "0"),  # int64
+    4: ("int", "0"),  # uint64
+    5: ("int", "0"),  # int32
+    8: ("bool", "False"),
+    9: ("str", '""'),
+    12: ("bytes", 'b""'),
+    13: ("int", "0"),  # uint32
+    17: ("int", "0"),  # sint32
+    18: ("int", "0"),  # sint64
+}
+_TYPE_ENUM, _TYPE_MESSAGE = 14, 11
+_LABEL_REPEATED = 3
+
+
+def upper_snake(camel: str) -> str:
+    return re.sub(r"(?<!^)(?=[A-Z])", "_", camel).upper()
+
+
+def _protoc(out_dir: Path, *args: str) -> None:
+    try:
+        from grpc_tools import protoc  # noqa: F401 - only to name what is missing
+    except ImportError:
+        raise SystemExit(
+            "schemas.codegen needs protoc: pip install grpcio-tools (in the test extra)"
+        ) from None
+    cmd = [sys.executable, "-m", "grpc_tools.protoc", f"-I{PROTO_ROOT}", *args, PROTO_FILE]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=out_dir)
+    if r.returncode:
+        raise SystemExit(f"protoc failed: {r.stderr.strip()}")
+
+
+def descriptor_with_comments():
+    """The FileDescriptorProto of the proto file, with source info (comments)."""
+    from google.protobuf import descriptor_pb2
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "fds.bin"
+        _protoc(Path(tmp), f"--descriptor_set_out={out}", "--include_source_info")
+        fds = descriptor_pb2.FileDescriptorSet.FromString(out.read_bytes())
+    (fdp,) = fds.file
+    return fdp
+
+
+def pb2_source() -> str:
+    """protoc's Python output, its module name set to where it lives in this package."""
+    with tempfile.TemporaryDirectory() as tmp:
+        _protoc(Path(tmp), f"--python_out={tmp}")
+        text = (Path(tmp) / PROTO_FILE.replace(".proto", "_pb2.py")).read_text()
+    return text.replace("'ncs.v1.messages_pb2'", f"'{PB2_MODULE}'")
+
+
+def _comments(fdp) -> dict[tuple[int, ...], str]:
+    out = {}
+    for loc in fdp.source_code_info.location:
+        text = (loc.leading_comments or loc.trailing_comments).strip()
+        if text:
+            out[tuple(loc.path)] = " ".join(line.strip() for line in text.splitlines())
+    return out
+
+
+class _Gen:
+    def __init__(self, fdp) -> None:
+        self.fdp = fdp
+        self.package = fdp.package
+        self.comments = _comments(fdp)
+        self.enums = {e.name for e in fdp.enum_type}
+        self.lines: list[str] = []
+
+    def w(self, line: str = "") -> None:
+        self.lines.append(line)
+
+    def _short(self, type_name: str) -> str:
+        return type_name.removeprefix(f".{self.package}.")
+
+    def _map_value(self, msg, field) -> int | None:
+        """The value type of a map field (its synthetic entry message), else None."""
+        if field.label != _LABEL_REPEATED or field.type != _TYPE_MESSAGE:
+            return None
+        entry = self._short(field.type_name).split(".")[-1]
+        for nested in msg.nested_type:
+            if nested.name == entry and nested.options.map_entry:
+                return nested.field[1].type
+        return None
+
+    def generate(self) -> str:
+        w = self.w
+        w('"""Python types of the ncs wire contract: GENERATED by schemas/codegen.py from')
+        w(f"schemas/proto/{PROTO_FILE}. Do not edit; run ``make proto``.")
+        w("")
+        w("Rules the proto cannot state (required enums, consistency) are in schemas.rules.")
+        w('"""')
+        w("")
+        w("# ruff: noqa: E501")
+        w("from __future__ import annotations")
+        w("")
+        w("import enum")
+        w("from dataclasses import dataclass, field")
+        w("from typing import Any, ClassVar")
+        w("")
+        w("from schemas import messages_pb2 as _pb")
+        w("from schemas import rules as _rules")
+        w("")
+        w(f'PACKAGE = "{self.package}"')
+        w(f'PROTO_FILE_NAME = "{self.fdp.name}"')
+        for i, e in enumerate(self.fdp.enum_type):
+            self._enum(i, e)
+        for i, msg in enumerate(self.fdp.message_type):
+            self._dataclass(i, msg)
+        self._converters()
+        w("")
+        w("")
+        names = ", ".join(e.name for e in self.fdp.enum_type)
+        w(f"ENUMS: tuple[type[enum.IntEnum], ...] = ({names})")
+        w("MESSAGE_TYPES: dict[str, type] = {")
+        for msg in self.fdp.message_type:
+            w(f"    {msg.name}.schema_name: {msg.name},")
+        w("}")
+        w("PB_CLASSES: dict[type, Any] = {")
+        for msg in self.fdp.message_type:
+            w(f"    {msg.name}: _pb.{msg.name},")
+        w("}")
+        w("TO_PB: dict[type, Any] = {")
+        for msg in self.fdp.message_type:
+            w(f"    {msg.name}: _to_{msg.name},")
+        w("}")
+        w("FROM_PB: dict[type, Any] = {")
+        for msg in self.fdp.message_type:
+            w(f"    {msg.name}: _from_{msg.name},")
+        w("}")
+        w("UNKNOWN: dict[type, Any] = {")
+        for msg in self.fdp.message_type:
+            w(f"    {msg.name}: _unknown_{msg.name},")
+        w("}")
+        return "\n".join(self.lines) + "\n"
+
+    def _doc(self, path: tuple[int, ...], indent: str) -> None:
+        text = self.comments.get(path)
+        if text:
+            self.w(f"{indent}{_docstring(text)}")
+            self.w("")
+
+    def _enum(self, i: int, e) -> None:
+        w = self.w
+        w("")
+        w("")
+        w(f"class {e.name}(enum.IntEnum):")
+        self._doc((5, i), "    ")
+        prefix = upper_snake(e.name) + "_"
+        for j, v in enumerate(e.value):
+            note = self.comments.get((5, i, 2, j))
+            w(f"    {v.name.removeprefix(prefix)} = {v.number}" + (f"  # {note}" if note else ""))
+        w("")
+        w("")
+        w(f"_{e.name}_BY_NUMBER: dict[int, {e.name}] = {{v.value: v for v in {e.name}}}")
+
+    def _fields(self, msg):
+        """(name, annotation, default expression, kind, extra) per field, in order."""
+        out = []
+        for f in msg.field:
+            mv = self._map_value(msg, f)
+            if mv is not None:
+                out.append((f.name, f"dict[str, {_SCALARS[mv][0]}]", None, "map", None))
+            elif f.type == _TYPE_ENUM:
+                enum = self._short(f.type_name)
+                if f.label == _LABEL_REPEATED:
+                    out.append((f.name, f"tuple[{enum}, ...]", "()", "enums", enum))
+                else:
+                    out.append((f.name, enum, f"{enum}.{self._zero(enum)}", "enum", enum))
+            elif f.type == _TYPE_MESSAGE:
+                sub = self._short(f.type_name)
+                if f.label == _LABEL_REPEATED:
+                    out.append((f.name, f"tuple[{sub}, ...]", "()", "messages", sub))
+                else:
+                    out.append((f.name, f"{sub} | None", "None", "message", sub))
+            else:
+                py, default = _SCALARS[f.type]
+                if f.label == _LABEL_REPEATED:
+                    out.append((f.name, f"tuple[{py}, ...]", "()", "scalars", None))
+                else:
+                    out.append((f.name, py, default, "scalar", None))
+        return out
+
+    def _zero(self, enum: str) -> str:
+        e = next(e for e in self.fdp.enum_type if e.name == enum)
+        v0 = next(v for v in e.value if v.number == 0)
+        return v0.name.removeprefix(upper_snake(enum) + "_")
+
+    def _dataclass(self, i: int, msg) -> None:
+        w = self.w
+        base = f"_rules.{msg.name}Rules" if f"{msg.name}Rules" in _rules_names() else ""
+        w("")
+        w("")
+        w("@dataclass(frozen=True, slots=True, kw_only=True)")
+        w(f"class {msg.name}({base}):" if base else f"class {msg.name}:")
+        self._doc((4, i), "    ")
+        w(f'    schema_name: ClassVar[str] = "{self.package}.{msg.name}"')
+        w("")
+        fields = self._fields(msg)
+        for j, (name, ann, default, kind, _extra) in enumerate(fields):
+            note = self.comments.get((4, i, 2, j))
+            if note:
+                w(f"    # {note}")
+            if kind == "map":
+                w(f"    {name}: {ann} = field(default_factory=dict)")
+            else:
+                w(f"    {name}: {ann} = {default}")
+        w("")
+        w("    def __post_init__(self) -> None:")
+        body = False
+        for name, _ann, _default, kind, extra in fields:
+            if kind in ("scalars", "messages"):
+                w(f"        if type(self.{name}) is not tuple:")
+                w(f'            object.__setattr__(self, "{name}", tuple(self.{name}))')
+                body = True
+            elif kind == "enums":
+                w(
+                    f'        object.__setattr__(self, "{name}", '
+                    f"tuple({extra}(v) for v in self.{name}))"
+                )
+                body = True
+            elif kind == "map":
+                w(f"        if type(self.{name}) is not dict:")
+                w(f'            object.__setattr__(self, "{name}", dict(self.{name}))')
+                body = True
+            elif kind == "enum":
+                w(f"        if type(self.{name}) is not {extra}:")
+                w(f'            object.__setattr__(self, "{name}", {extra}(self.{name}))')
+                body = True
+        if base:
+            w("        self._check()")
+            body = True
+        if not body:
+            w("        pass")
+
+    def _converters(self) -> None:
+        w = self.w
+        w("")
+        w("")
+        w("# " + "-" * 75 + " converters")
+        for msg in self.fdp.message_type:
+            fields = self._fields(msg)
+            w("")
+            w("")
+            w(f"def _to_{msg.name}(m: {msg.name}) -> Any:")
+            args = []
+            for name, _ann, _d, kind, extra in fields:
+                if kind == "message":
+                    args.append(f"{name}=None if m.{name} is None else _to_{extra}(m.{name})")
+                elif kind == "messages":
+                    args.append(f"{name}=[_to_{extra}(e) for e in m.{name}]")
+                else:
+                    args.append(f"{name}=m.{name}")
+            w(f"    return _pb.{msg.name}(")
+            for a in args:
+                w(f"        {a},")
+            w("    )")
+            w("")
+            w("")
+            w(f"def _from_{msg.name}(p: Any) -> {msg.name}:")
+            w(f"    return {msg.name}(")
+            for name, _ann, _d, kind, extra in fields:
+                if kind == "message":
+                    w(f'        {name}=_from_{extra}(p.{name}) if p.HasField("{name}") else None,')
+                elif kind == "messages":
+                    w(f"        {name}=tuple(_from_{extra}(e) for e in p.{name}),")
+                elif kind == "enum":
+                    w(f"        {name}=_{extra}_BY_NUMBER.get(p.{name}, p.{name}),")
+                elif kind in ("scalars", "enums"):
+                    w(f"        {name}=tuple(p.{name}),")
+                elif kind == "map":
+                    w(f"        {name}=dict(p.{name}),")
+                else:
+                    w(f"        {name}=p.{name},")
+            w("    )")
+            w("")
+            w("")
+            w(f"def _unknown_{msg.name}(p: Any) -> bool:")
+            w('    """Whether ``p`` or a message inside it holds fields unknown to the schema."""')
+            checks = ["bool(len(_UnknownFieldSet(p)))"]
+            for name, _ann, _d, kind, extra in fields:
+                if kind == "message":
+                    checks.append(f'(p.HasField("{name}") and _unknown_{extra}(p.{name}))')
+                elif kind == "messages":
+                    checks.append(f"any(_unknown_{extra}(e) for e in p.{name})")
+            w("    return " + " or ".join(checks))
+        self.lines.insert(
+            self.lines.index("from schemas import messages_pb2 as _pb"),
+            "from google.protobuf.unknown_fields import UnknownFieldSet as _UnknownFieldSet",
+        )
+        self.lines.insert(self.lines.index("from schemas import messages_pb2 as _pb"), "")
+
+
+def _docstring(text: str) -> str:
+    text = text.replace('"""', "'''")
+    return f'"""{text}"""'
+
+
+def _rules_names() -> set[str]:
+    from schemas import rules
+
+    return set(vars(rules))
+
+
+def types_source(fdp=None) -> str:
+    """The text of ``messages_types.py`` (for a descriptor with comments: protoc's)."""
+    return _Gen(fdp if fdp is not None else descriptor_with_comments()).generate()
+
+
+def _format(text: str, path: Path) -> str:
+    """The text as ``ruff format`` writes it (the project's style), if ruff is installed."""
+    try:
+        r = subprocess.run(
+            [sys.executable, "-m", "ruff", "format", "--stdin-filename", str(path), "-"],
+            input=text,
+            capture_output=True,
+            text=True,
+            cwd=HERE.parent,
+        )
+    except OSError:
+        return text
+    return r.stdout if r.returncode == 0 else text
+
+
+def outputs() -> dict[Path, str]:
+    return {
+        PB2_OUT: pb2_source(),
+        TYPES_OUT: _format(types_source(), TYPES_OUT),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="python -m schemas.codegen", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--check", action="store_true", help="fail if a generated file is stale")
+    args = p.parse_args(argv)
+    stale = []
+    for path, text in outputs().items():
+        current = path.read_text() if path.exists() else None
+        if current == text:
+            continue
+        if args.check:
+            stale.append(path.name)
+        else:
+            path.write_text(text)
+            print(f"wrote {path.relative_to(HERE.parent)}")
+    if stale:
+        print(f"stale: {', '.join(stale)} (run make proto)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
