@@ -14,6 +14,8 @@ WORKDIR /app
 # dependencies first (a layer that changes only with pyproject.toml), then the code
 COPY pyproject.toml README.md ./
 COPY schemas/ schemas/
+COPY dynamics/ dynamics/
+COPY bus/ bus/
 COPY plant_node/ plant_node/
 COPY controller_node/ controller_node/
 COPY scheduler/ scheduler/

@@ -7,7 +7,7 @@
 # ends; the router keeps running until `docker compose down`.
 #
 # Every process is what `ncs run scenarios/round-robin.toml --connect tcp/router:7447
-# --run-id compose` would start (ncs.launcher.plan), with the fixed run id "compose", client
+# --run-id compose` would start (ncs.launch.plan.plan), with the fixed run id "compose", client
 # mode to the router, and config/zenoh/client-wait.json5 so that a process started before the
 # router waits for it. tests/test_compose.py checks this file statically (no Docker engine
 # there): every command against the real command-line parsers and launcher.plan, the pins

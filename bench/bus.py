@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ncs.launcher import launch
-from ncs.mcapio import open_recording
+from ncs.launch.launcher import launch
+from ncs.recording.reader import open_recording
 from ncs.simulate import simulate
 from schemas import scenario as sc
 from schemas.messages import decode

@@ -10,13 +10,13 @@ The recording is synthetic but has the layout and message mix of a real run: eve
 Tick, per loop a Measurement, a ControllerReply (a 6-step sequence with SolverStats) and a
 PlantState, one Apply carrying the delivered sequences, and ChannelEvents (drops, delays,
 an idle slot every 50 ticks); metadata holds a valid scenario. It is written with
-:class:`ncs.mcapio.RecordingWriter` from bytes encoded once per message with the protobuf
+:class:`ncs.recording.writer.RecordingWriter` from bytes encoded once per message with the protobuf
 classes, to a temporary directory (or ``--keep DIR``).
 
 Measured, best of ``--repeat`` runs each, in this process (no interpreter start-up):
 
-* inspect: :func:`ncs.inspect.inspect_recording` (read + decode + summary), messages / s;
-* view: :func:`ncs.view.view_recording` with ``save=`` an .rrd (read + columns + Rerun
+* inspect: :func:`ncs.analysis.report.inspect_recording` (read + decode + summary), messages / s;
+* view: :func:`ncs.viz.rerun.view_recording` with ``save=`` an .rrd (read + columns + Rerun
   ``send_columns`` + flush), messages / s.
 
 Targets: inspect >= 200 000 msg/s, view >= 100 000 msg/s.
@@ -63,7 +63,7 @@ def write_recording(path: Path, *, loops: int = 4, ticks: int = 14_000, seed: in
     """Write the synthetic run to ``path``; the number of messages written."""
     import numpy as np
 
-    from ncs.mcapio import RecordingWriter
+    from ncs.recording.writer import RecordingWriter
     from schemas import keys
     from schemas import messages as m
 
@@ -250,8 +250,8 @@ def _args(args: Any) -> argparse.Namespace:
 
 def run(args: Any = None) -> dict[str, Any]:
     """Write the recording, time inspect and view --save; the measurements as a dict."""
-    from ncs.inspect import inspect_recording
-    from ncs.view import view_recording
+    from ncs.analysis.report import inspect_recording
+    from ncs.viz.rerun import view_recording
 
     a = _args(args)
     with tempfile.TemporaryDirectory(prefix="ncs-bench-inspect-") as tmp:

@@ -6,7 +6,7 @@
 Measured in one invocation, configurations interleaved (peer, router, peer, router, ...) so
 that a machine shared with other work loads them alike; the ratios are router / peer:
 
-1. **per tick**: ``ncs.launcher.launch`` of scenarios/round-robin.toml in lockstep, once with
+1. **per tick**: ``ncs.launch.launcher.launch`` of scenarios/round-robin.toml in lockstep, once with
    the default peer hub and once in client mode through an ``ncs router`` (``--connect``);
    the per-tick latency is the interval between consecutive ``Tick`` stamps in the MCAP (one
    tick = Tick, measurement, reply, Apply, three states: a chain of message hops).
@@ -51,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _session(mode: str, connect: list[str], listen: list[str]):
-    from ncs.net import NetConfig, open_session
+    from bus.net import NetConfig, open_session
 
     return open_session(NetConfig(connect=tuple(connect), listen=tuple(listen), mode=mode))
 
@@ -170,8 +170,8 @@ def round_trip(*, pong_argv: list[str], ping_argv: list[str], timeout_s: float =
 
 
 def loopback_round_trips(n: int, repeats: int) -> dict:
-    from ncs.net import free_port
-    from ncs.router import RouterProcess
+    from bus.net import free_port
+    from ncs.launch.router import RouterProcess
 
     res: dict[str, list[dict]] = {"peer": [], "router": []}
     for _ in range(repeats):
@@ -274,7 +274,7 @@ def three_hosts():
 
 
 def netns_round_trips(n: int, repeats: int) -> dict:
-    from ncs.router import RouterProcess
+    from ncs.launch.router import RouterProcess
 
     res: dict[str, list[dict]] = {"peer": [], "router": []}
     with three_hosts() as (ns, addr):
@@ -310,7 +310,7 @@ def netns_round_trips(n: int, repeats: int) -> dict:
 
 
 def _tick_intervals_us(path: Path, run_id: str) -> list[float]:
-    from ncs.mcapio import open_recording
+    from ncs.recording.reader import open_recording
     from schemas import keys
     from schemas.messages import Tick, decode
 
@@ -323,9 +323,9 @@ def _tick_intervals_us(path: Path, run_id: str) -> list[float]:
 
 
 def per_tick(ticks: int, repeats: int) -> dict:
-    from ncs.launcher import launch
-    from ncs.net import free_port
-    from ncs.router import RouterProcess
+    from bus.net import free_port
+    from ncs.launch.launcher import launch
+    from ncs.launch.router import RouterProcess
     from schemas import scenario as sc
 
     scenario = sc.load(SCENARIO)

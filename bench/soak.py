@@ -2,7 +2,7 @@
 
 ``python -m bench soak [--ticks N] [--tick-period S]`` (or ``python -m bench.soak``).
 
-The run is ``ncs.launcher.launch`` of scenarios/soak.toml (round-robin over three loops whose
+The run is ``ncs.launch.launcher.launch`` of scenarios/soak.toml (round-robin over three loops whose
 plants stay finite on fallback inputs; ``--scenario`` for another) in real time, the launcher's
 hub on a loopback port this benchmark connects an observer session to. The observer learns
 every node's pid from its ``NodeStatus`` and samples ``VmRSS`` (and ``VmHWM``, the peak) from
@@ -173,7 +173,7 @@ def _pct(values) -> dict[str, float]:
 
 def analyse(path: Path, run_id: str, period_ns: int) -> dict:
     """Misses and latencies from a recording of a real-time run (a truncated one too)."""
-    from ncs.mcapio import open_recording
+    from ncs.recording.reader import open_recording
     from schemas import keys
     from schemas.messages import (
         ChannelEvent,
@@ -246,8 +246,8 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from ncs.launcher import launch
-    from ncs.net import NetConfig, free_port, open_session
+    from bus.net import NetConfig, free_port, open_session
+    from ncs.launch.launcher import launch
     from schemas import keys
     from schemas import scenario as sc
 

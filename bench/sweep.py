@@ -43,11 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _time_sweep(points, opts, jobs: int) -> tuple[float, list]:
-    from ncs import sweep
+    from ncs.sweep import metrics, runner
 
-    sweep._certified.cache_clear()  # every configuration pays for its own certification
+    metrics._certified.cache_clear()  # every configuration pays for its own certification
     t0 = time.perf_counter()
-    outcome = sweep.run_points(points, opts, jobs=jobs)
+    outcome = runner.run_points(points, opts, jobs=jobs)
     wall = time.perf_counter() - t0
     if outcome.failed or outcome.interrupted:
         raise RuntimeError(f"sweep with --jobs {jobs} did not finish: {outcome.failed}")
@@ -55,7 +55,8 @@ def _time_sweep(points, opts, jobs: int) -> tuple[float, list]:
 
 
 def run(args: argparse.Namespace | None = None) -> dict:
-    from ncs import sweep
+    from ncs.sweep import points as sweep_points
+    from ncs.sweep import runner, sequences
     from schemas import scenario as sc
 
     scenario_path = Path(getattr(args, "scenario", None) or SCENARIO)
@@ -65,9 +66,9 @@ def run(args: argparse.Namespace | None = None) -> dict:
     record = not getattr(args, "no_record", False)
     repeats = max(1, getattr(args, "repeats", None) or 1)
     scenario = sc.load(scenario_path)
-    seqs = sweep.access_sequences(len(scenario.loops), max_period,
-                                  once=sweep.once_loops(scenario, None))
-    points = sweep.sequence_points(scenario, seqs, ticks=ticks)
+    seqs = sequences.access_sequences(len(scenario.loops), max_period,
+                                  once=sequences.once_loops(scenario, None))
+    points = sweep_points.sequence_points(scenario, seqs, ticks=ticks)
     walls: dict[int, list[float]] = {j: [] for j in jobs_list}
     same: dict[int, bool] = dict.fromkeys(jobs_list, True)
     reference = None
@@ -75,7 +76,7 @@ def run(args: argparse.Namespace | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
         for rep in range(repeats):  # interleaved, so that a busy moment hits every value
             for jobs in jobs_list:
-                opts = sweep.RunOptions(out_dir=os.path.join(tmp, f"r{rep}-jobs{jobs}"),
+                opts = runner.RunOptions(out_dir=os.path.join(tmp, f"r{rep}-jobs{jobs}"),
                                         record=record)
                 wall, results = _time_sweep(points, opts, jobs)
                 numbers = [(r.point.label, {k: m.to_json() for k, m in r.loops.items()})

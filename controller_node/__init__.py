@@ -1,0 +1,10 @@
+"""The controller side of a loop (spec §2-§4).
+
+``ocp``         OCP-1, OCP-2_h and OCP-3: built once per horizon, solved many times
+``algorithms``  Algorithms 1, 2 and 3 as policies (``on_grant(t, x) -> Decision``)
+``fsclf``       certification (the smallest M), the Algorithm 3 horizon bound
+``core``        one loop's controller without a bus: measurement in, reply out
+``node``        the process shell on the bus (``python -m controller_node``)
+
+Builds on ``dynamics`` (models, V) and ``bus``; never imports the plant or the tools.
+"""

@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller_node.fsclf import make_V
-from controller_node.ocp import Ocp, OcpSolution
-from plant_node.models import compile_model
+from controller_node.ocp import Ocp, OcpSolution, loop_ocp
+from dynamics.lyapunov import make_V
+from dynamics.models import compile_model
 from schemas.messages import SolveStatus
 from schemas.scenario import LoopSpec
 
@@ -38,38 +38,6 @@ class Decision:
     @property
     def unused(self) -> bool:
         return self.u is None
-
-
-def loop_ocp(
-    loop: LoopSpec,
-    H: int,
-    *,
-    contraction: bool,
-    name: str,
-    soft: bool = False,
-    solver: str = "sqp",
-    model=None,
-    V=None,
-) -> Ocp:
-    """The OCP of ``loop`` over ``H`` steps, with the loop's bounds and soft penalty;
-    ``model`` (compiled) and ``V`` are built from the loop unless given."""
-    model = model if model is not None else compile_model(loop.model)
-    return Ocp(
-        g=model.g,
-        V=V if V is not None else make_V(loop),
-        n=loop.n,
-        m=loop.m,
-        H=H,
-        contraction=contraction,
-        u_min=loop.u_min,
-        u_max=loop.u_max,
-        x_min=loop.x_min,
-        x_max=loop.x_max,
-        soft=soft,
-        penalty=loop.soft_penalty,
-        solver=solver,
-        name=name,
-    )
 
 
 class Policy:

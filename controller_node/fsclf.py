@@ -11,19 +11,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import casadi as ca
 import numpy as np
 
-from plant_node.expr_casadi import compile_scalar
+from controller_node.ocp import loop_ocp
+from dynamics.lyapunov import make_V
 from schemas.scenario import LoopSpec
-
-
-def make_V(loop: LoopSpec) -> ca.Function:
-    """``V(x)`` of a loop as a CasADi function: ``x' P x`` or the scenario's expression."""
-    if loop.P is not None:
-        x = ca.SX.sym("x", loop.n)
-        return ca.Function("V", [x], [ca.bilin(ca.DM(loop.P), x, x)], ["x"], ["V"])
-    return compile_scalar(loop.V, x_dim=loop.n, name="V")
 
 
 def contraction_ratio(A, B, P, M: int) -> float:
@@ -154,8 +146,6 @@ def level_set_samples(loop: LoopSpec, count: int, rng: np.random.Generator) -> n
 
 
 def _block_ocp(loop: LoopSpec, M: int):
-    from controller_node.algorithms import loop_ocp  # algorithms imports this module
-
     return loop_ocp(loop, M, contraction=True, name="OCP-1")
 
 

@@ -17,9 +17,10 @@ import argparse
 import logging
 import time
 
+from bus.main import node_main
+from bus.net import add_network_flags
+from bus.node import IDLE_TIMEOUT_S, Node, Stop
 from controller_node.core import ControllerLoop
-from ncs.net import add_network_flags
-from ncs.node import IDLE_TIMEOUT_S, Node, Stop, node_main
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import NcsError

@@ -40,9 +40,12 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from plant_node.numeric import NumericFunction
+from dynamics.lyapunov import make_V
+from dynamics.models import compile_model
+from dynamics.numeric import NumericFunction
 from schemas.errors import SolverError
 from schemas.messages import SolveStatus
+from schemas.scenario import LoopSpec
 
 TERMINAL_WEIGHT = 1e-3
 FEAS_TOL = 1e-7  # constraint violation accepted as feasible
@@ -322,3 +325,35 @@ class Ocp:
 
 def _is_sx(f: ca.Function) -> bool:
     return f.is_a("SXFunction")
+
+
+def loop_ocp(
+    loop: LoopSpec,
+    H: int,
+    *,
+    contraction: bool,
+    name: str,
+    soft: bool = False,
+    solver: str = "sqp",
+    model=None,
+    V=None,
+) -> Ocp:
+    """The OCP of ``loop`` over ``H`` steps, with the loop's bounds and soft penalty;
+    ``model`` (compiled) and ``V`` are built from the loop unless given."""
+    model = model if model is not None else compile_model(loop.model)
+    return Ocp(
+        g=model.g,
+        V=V if V is not None else make_V(loop),
+        n=loop.n,
+        m=loop.m,
+        H=H,
+        contraction=contraction,
+        u_min=loop.u_min,
+        u_max=loop.u_max,
+        x_min=loop.x_min,
+        x_max=loop.x_max,
+        soft=soft,
+        penalty=loop.soft_penalty,
+        solver=solver,
+        name=name,
+    )

@@ -1,9 +1,8 @@
 """The recorder process: every message under ``ncs/<run-id>/**`` into one MCAP file.
 
 The recorder's main thread does the recording itself: one FIFO subscriber on
-``ncs/<run-id>/**`` that it drains (no Zenoh callback thread to wake per
-message: that hand-off cost ~30 us of CPU per message, and the recorder
-receives every message of the run). The FIFO is bounded: a recorder that
+``ncs/<run-id>/**`` that it drains (no Zenoh callback thread to wake per message, a
+hand-off that costs CPU on every message of the run). The FIFO is bounded: a recorder that
 falls behind blocks Zenoh's delivery, so publishers (congestion control
 BLOCK) slow down instead of anything being lost. A helper thread wakes the
 main thread every 50 ms with a session-local message, so that timeouts and
@@ -28,9 +27,10 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from ncs.net import add_network_flags
-from ncs.node import Node, Stop, node_main
-from ncs.recording import open_writer, run_metadata
+from bus.main import node_main
+from bus.net import add_network_flags
+from bus.node import Node, Stop
+from ncs.recording.layout import open_writer, run_metadata
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import ProtocolError, RunError
@@ -41,10 +41,9 @@ log = logging.getLogger(__name__)
 FINAL_STATUS_TIMEOUT_S = 10.0  # after RunStop: wait this long for the nodes' final counts
 INTERRUPTED_GRACE_S = 2.0  # after SIGINT/SIGTERM (the launcher kills after 10 s)
 FLUSH_EVERY_S = 1.0
-FIFO_CAPACITY = 128  # samples waiting for the main thread; then Zenoh blocks (see above)
-# (small: a waiting sample pins the whole Zenoh receive batch it came in, up to 64 KiB,
-# so the FIFO can hold up to 128 x 64 KiB = 8 MiB. Measured in the overloaded 1 kHz soak:
-# 1024 samples grew the recorder's RSS by +40 MiB, 64 by +8.5 MiB, with the same lag)
+# samples waiting for the main thread, then Zenoh blocks (see above); small, because a waiting
+# sample pins the whole Zenoh receive batch it came in (up to 64 KiB): 8 MiB at most
+FIFO_CAPACITY = 128
 WAKE_PERIOD_S = 0.05
 DRAIN_BATCH = 256
 
@@ -57,7 +56,7 @@ class Recorder:
         self.errors = 0
         self.lock = threading.Lock()
         self.on_control = None  # callback for RunStop / NodeStatus
-        self.live = None  # ncs.view.LiveLogger when streaming to Rerun
+        self.live = None  # ncs.viz.live.LiveLogger when streaming to Rerun
 
     def on_sample(self, sample, key: str | None = None) -> None:
         """Record one Zenoh sample; no exception escapes (counted, logged, and then the
@@ -200,7 +199,8 @@ def live_logger(scenario: sc.Scenario, run_id: str, target: str):
     the tests use) or a viewer at a URL (``rerun+http://HOST:PORT/proxy``)."""
     import rerun as rr
 
-    from ncs.view import APPLICATION_ID, LiveLogger, viewer_executable
+    from ncs.viz.live import LiveLogger
+    from ncs.viz.rerun import APPLICATION_ID, viewer_executable
 
     stream = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
     if target == "spawn":

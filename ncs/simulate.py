@@ -16,15 +16,18 @@ MCAP in the layout of a bus run.
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 from controller_node.core import ControllerLoop
+from ncs.analysis.columns import ReplyColumns, StateColumns, reply_columns, state_columns
+from ncs.analysis.counts import LoopCounts, loop_counts
 from plant_node.core import PlantLoop
-from scheduler.core import ChannelCore
+from scheduler.channel import ChannelCore
 from schemas import keys
-from schemas.messages import InputSource, PlantState, SolveStatus
+from schemas.messages import ControllerReply, PlantState
 from schemas.scenario import Scenario
 
 Emit = Callable[[str, object], None]
@@ -32,11 +35,34 @@ Emit = Callable[[str, object], None]
 
 @dataclass
 class LoopResult:
+    """One loop's messages of an in-process run, in tick order, and what they count."""
+
     name: str
+    index: int
     states: list[PlantState] = field(default_factory=list)
-    solves: int = 0
-    infeasible: int = 0
-    underruns: int = 0
+    replies: list[ControllerReply] = field(default_factory=list)
+
+    def state_columns(self) -> StateColumns:
+        return state_columns((s, s.stamp_ns) for s in self.states)[0]
+
+    def reply_columns(self) -> ReplyColumns:
+        return reply_columns((r, r.stamp_ns) for r in self.replies)
+
+    @functools.cached_property
+    def counts(self) -> LoopCounts:
+        return loop_counts(self.state_columns(), self.reply_columns())
+
+    @property
+    def solves(self) -> int:
+        return self.counts.solves
+
+    @property
+    def infeasible(self) -> int:
+        return self.counts.infeasible
+
+    @property
+    def underruns(self) -> int:
+        return self.counts.underruns
 
 
 @dataclass
@@ -64,7 +90,7 @@ def simulate(
     plants = [PlantLoop(lp, seed=seed) for lp in loops]
     ctrls = [ControllerLoop(lp, solver=solver) for lp in loops]
     channel = ChannelCore(scenario.channel, seed=seed)
-    results = {lp.name: LoopResult(lp.name) for lp in loops}
+    results = {lp.name: LoopResult(lp.name, lp.index) for lp in loops}
     out = emit or (lambda key, msg: None)
     k_tick, k_apply, k_event = keys.tick(run_id), keys.apply(run_id), keys.channel_event(run_id)
     k_meas = [keys.measurement(run_id, lp.name) for lp in loops]
@@ -85,10 +111,7 @@ def simulate(
             out(k_meas[i], meas)
             reply = ctrls[i].on_measurement(meas, clock_ns())
             out(k_reply[i], reply)
-            r = results[loops[i].name]
-            if reply.stats is not None:
-                r.solves += 1
-                r.infeasible += reply.stats.status != SolveStatus.OPTIMAL
+            results[loops[i].name].replies.append(reply)
             events(channel.submit(reply, t, clock_ns()))
         apply = channel.apply(t, clock_ns())
         out(k_apply, apply)
@@ -99,37 +122,9 @@ def simulate(
             state, evs = plant.apply(t, by_loop.get(i, ()), clock_ns())
             out(k_state[i], state)
             events(evs)
-            r = results[loops[i].name]
-            r.states.append(state)
-            r.underruns += state.source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD)
+            results[loops[i].name].states.append(state)
         if progress is not None:
             progress(t)
     return SimResult(
         scenario=scenario, ticks=T, loops=results, wall_ns=time.perf_counter_ns() - start
     )
-
-
-def row_status(state: PlantState) -> str:
-    """The ``status`` column: the solve behind a fresh input, else buffer or underrun."""
-    if state.source == InputSource.NEW_SEQUENCE:
-        return SolveStatus(state.seq_status).name.lower()
-    if state.source == InputSource.BUFFER:
-        return "buffer"
-    return "underrun"
-
-
-def csv_header(n: int, m: int) -> list[str]:
-    return ["loop", "t", *(f"x{i}" for i in range(n)), *(f"u{j}" for j in range(m)), "V", "status"]
-
-
-def csv_rows(names: dict[int, str], states: Iterable[PlantState]) -> Iterable[list]:
-    """One row per loop and tick, ``x`` the state at ``t`` and ``u`` the input applied at ``t``."""
-    for s in states:
-        yield [
-            names[s.loop],
-            s.t,
-            *(repr(float(v)) for v in s.x),
-            *(repr(float(v)) for v in s.u),
-            repr(float(s.v)),
-            row_status(s),
-        ]

@@ -11,10 +11,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from controller_node.fsclf import make_V
+from dynamics.lyapunov import make_V
+from dynamics.models import PlantSim, compile_model
+from dynamics.numeric import NumericFunction
 from plant_node.buffer import Offer, SequenceBuffer
-from plant_node.models import PlantSim, compile_model
-from plant_node.numeric import NumericFunction
 from schemas.messages import (
     ChannelEvent,
     ChannelEventKind,

@@ -13,8 +13,9 @@ import argparse
 import logging
 import time
 
-from ncs.net import add_network_flags
-from ncs.node import IDLE_TIMEOUT_S, Node, Stop, node_main
+from bus.main import node_main
+from bus.net import add_network_flags
+from bus.node import IDLE_TIMEOUT_S, Node, Stop
 from plant_node.core import PlantLoop
 from schemas import keys
 from schemas import scenario as sc

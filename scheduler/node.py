@@ -29,11 +29,12 @@ import logging
 import math
 import time
 from collections import deque
-from dataclasses import dataclass
 
-from ncs.net import add_network_flags
-from ncs.node import READY_PREFIX, Node, Stop, node_main, run_nodes
-from scheduler.core import ChannelCore, event
+from bus.main import node_main
+from bus.net import add_network_flags
+from bus.node import READY_PREFIX, Node, Stop, run_nodes
+from scheduler.channel import ChannelCore, event
+from scheduler.clock import Clock
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import RunError
@@ -45,51 +46,11 @@ from schemas.messages import (
     RunStart,
     RunStop,
 )
+from schemas.versions import versions
 
 log = logging.getLogger(__name__)
 
 GIVE_UP_S = 1.0  # real time: a reply this late after its tick is taken as never arriving
-
-
-@dataclass
-class Clock:
-    """Pacing of ticks: lockstep (period 0) or real time with a period in ns."""
-
-    period_ns: int = 0
-    deadline_fraction: float = 0.5
-    t0_ns: int = 0
-
-    @property
-    def realtime(self) -> bool:
-        return self.period_ns > 0
-
-    def start(self) -> None:
-        self.t0_ns = time.monotonic_ns()
-
-    def tick_start_ns(self, t: int) -> int:
-        return self.t0_ns + t * self.period_ns
-
-    def wait_until(self, t_ns: int) -> None:
-        while (left := t_ns - time.monotonic_ns()) > 0:
-            time.sleep(min(left / 1e9, 0.05))
-
-    def reply_deadline_ns(self, t: int) -> int:
-        return self.tick_start_ns(t) + int(self.period_ns * self.deadline_fraction)
-
-    def state_deadline_ns(self, t: int) -> int:
-        return self.tick_start_ns(t + 1)
-
-
-def versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for pkg in ("ncs-cosim", "eclipse-zenoh", "casadi", "numpy", "mcap", "protobuf", "rerun-sdk"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
 
 
 class SchedulerRun:

@@ -1,4 +1,10 @@
-"""One exception root for the project and its few subclasses (see ../shared/style.md)."""
+"""One exception root for the project, its few subclasses, and the exit codes they map to.
+
+Every process and command exits with one of :data:`EXIT_OK` (0), :data:`EXIT_FAILED` (1: a
+run failed, a node died, messages went missing), :data:`EXIT_USAGE` (2: bad input, a
+scenario file, a flag, a file that is not MCAP) or :data:`EXIT_INTERRUPTED` (130: SIGINT
+or SIGTERM); :func:`exit_code` maps an error to its code.
+"""
 
 from __future__ import annotations
 
@@ -43,3 +49,15 @@ class SolverError(NcsError):
 
 class RunError(NcsError):
     """A multi-process run failed: a node died, a wait timed out, messages went missing."""
+
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def exit_code(exc: BaseException) -> int:
+    """The exit code for an error that ends a process or command."""
+    if isinstance(exc, KeyboardInterrupt):
+        return EXIT_INTERRUPTED
+    if isinstance(exc, ConfigError | ProtocolError):
+        return EXIT_USAGE
+    return EXIT_FAILED

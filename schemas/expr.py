@@ -6,7 +6,10 @@ hand-written tokenizer and a recursive-descent (precedence-climbing) parser. No 
 ever evaluated: nothing here calls ``eval``, ``exec``, ``compile`` or ``ast``, and the only
 names an expression can reach are the variables the caller allows, the constant ``pi`` and six
 functions. The tree is turned into numbers (:func:`evaluate`) or into any other algebra, such
-as CasADi's (``plant_node.expr_casadi``), by one generic tree walk, :func:`fold`.
+as CasADi's (``dynamics.expr_casadi``), by one generic tree walk, :func:`fold`.
+
+This module is long because the tokenizer, the parser, the tree and its walk are one
+language: each part is only correct together with the others.
 
 Grammar (EBNF; whitespace -- space, tab, CR, LF -- may separate any two tokens)::
 

@@ -2,6 +2,7 @@
 schemas/proto/ncs/v1/messages.proto. Do not edit; run ``make proto``.
 
 Rules the proto cannot state (required enums, consistency) are in schemas.rules.
+This module is long because it is generated: one class and two converters per message.
 """
 
 # ruff: noqa: E501

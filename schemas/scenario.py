@@ -21,6 +21,9 @@ File layout (all keys except ``[[loops]]`` optional)::
 The built-in models ``reference`` and ``reference-perturbed`` are the example
 of ``../shared/spec/fsclf-mpc.md`` §6. Maths is in the spec; this module only
 checks shapes and ranges (numpy for the positive-definiteness test).
+
+This module is long because every key of the file format is checked in this one place, so
+that every problem of a file is found and reported at once, with its file and key.
 """
 
 from __future__ import annotations
@@ -165,11 +168,32 @@ class Scenario:
         wanted = [self.loop(n) for n in names]
         return tuple(sorted(wanted, key=lambda lp: lp.index))
 
-    def with_run(self, **changes: Any) -> Scenario:
-        return replace(self, run=replace(self.run, **changes))
+    def subset(self, names: Sequence[str] | None) -> Scenario:
+        """The scenario reduced to the loops named, re-indexed from 0, with the channel's slot
+        table restricted to them (the scenario itself when ``names`` is empty)."""
+        if not names:
+            return self
+        keep = self.select(names)
+        old_to_new = {lp.index: i for i, lp in enumerate(keep)}
+        slots = tuple(
+            tuple(old_to_new[i] for i in slot if i in old_to_new) for slot in self.channel.slots
+        )
+        return replace(
+            self,
+            loops=tuple(replace(lp, index=i) for i, lp in enumerate(keep)),
+            channel=replace(self.channel, slots=slots),
+        )
 
-    def with_channel(self, channel: ChannelSpec) -> Scenario:
-        return replace(self, channel=channel)
+
+def parse_loop_list(text: str | Sequence[str] | None) -> list[str]:
+    """Loop names from a comma-separated list (``--loops a,b``) or a sequence of names;
+    ``None`` or empty is ``[]`` (all loops). Whether the names exist is
+    :meth:`Scenario.select`'s to say, naming the scenario's loops."""
+    if text is None:
+        return []
+    if isinstance(text, str):
+        return [n.strip() for n in text.split(",") if n.strip()]
+    return list(text)
 
 
 # --------------------------------------------------------------------------- loading

@@ -8,9 +8,9 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from ncs.cli import write_csv
-from ncs.export import read_states
-from ncs.mcapio import open_recording
+from ncs.analysis.run import read_run
+from ncs.analysis.table import write_csv
+from ncs.recording.reader import open_recording
 from schemas.messages import decode
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,17 +37,14 @@ def by_loop(path: Path, suffix: str) -> dict[str, list]:
 
 
 def export_csv(path: Path) -> str:
-    names, states = read_states(path)
-    buf = io.StringIO()
-    _write(buf, names, states)
-    return buf.getvalue()
-
-
-def _write(buf, names, states) -> None:
+    """What ``ncs export PATH --csv -`` prints."""
     import contextlib
 
+    run = read_run(path, kinds={"state", "run_start"})
+    buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        write_csv("-", names, states)
+        write_csv("-", [(lp.index, name, lp.states) for name, lp in run.loops.items()])
+    return buf.getvalue()
 
 
 def simulate_csv(scenario: Path, ticks: int | None = None) -> str:

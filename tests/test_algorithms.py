@@ -487,8 +487,8 @@ def test_a_loop_whose_state_overflows_is_reported_once_where_it_diverged(tmp_pat
     is a DIVERGED channel event at the tick whose step produced it, once, and ``ncs
     inspect`` names the first tick whose state is not finite; the run goes on (a sweep
     wants the verdict, not a crash) and the loop that stays at 0 is untouched."""
-    from ncs.inspect import inspect_recording
-    from ncs.recording import simulation_writer
+    from ncs.analysis.report import inspect_recording
+    from ncs.recording.layout import simulation_writer
 
     scen = sc.loads(DIVERGING)
     writer, emit = simulation_writer(tmp_path / "d.mcap", scen, ticks=40, run_id="d")

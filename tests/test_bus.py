@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 from busutil import ROOT, by_loop, export_csv, messages, simulate_csv
 
-from ncs.launcher import launch
-from ncs.mcapio import open_recording
-from ncs.net import NetConfig, free_port, open_session
+from bus.net import NetConfig, free_port, open_session
+from ncs.launch.launcher import launch
+from ncs.recording.reader import open_recording
 from schemas import keys
 from schemas import scenario as sc
 from schemas.messages import (
@@ -496,7 +496,7 @@ def test_a_plant_applies_the_ticks_a_runstop_overtook(tmp_path):
     seen once as 3 of 360 states missing from an export while the count check passed). The
     plant applies every tick the run did first. Here the test's own session stands in for
     the other nodes and sends the RunStop before the last Apply on purpose."""
-    from ncs.node import READY_PREFIX, run_nodes
+    from bus.node import READY_PREFIX, run_nodes
     from schemas.messages import Apply, PlantState, RunStop, Tick, decode, encode
 
     path = scenario_file(
@@ -641,7 +641,7 @@ def test_a_diverging_loop_over_the_bus_is_reported_as_in_process(tmp_path):
     once from a non-finite measurement, with no solver call)."""
     from test_algorithms import DIVERGING
 
-    from ncs.inspect import inspect_recording
+    from ncs.analysis.report import inspect_recording
 
     path = tmp_path / "diverging.toml"
     path.write_text(DIVERGING)

@@ -1,7 +1,7 @@
 """docker-compose.yml and Dockerfile, checked without a Docker engine.
 
 Static: every service's command is parsed by the real command-line parser of its process (the
-parser ``main`` builds, captured before anything runs), equals what ``ncs.launcher.plan``
+parser ``main`` builds, captured before anything runs), equals what ``ncs.launch.plan.plan``
 would start for the scenario, names files the image contains; images and package versions
 are pinned and agree with pyproject.toml; the service graph is the scenario's (one plant and
 one controller per loop, a scheduler, a recorder, all depending on the router).
@@ -30,8 +30,8 @@ from unittest import mock
 import pytest
 from busutil import export_csv, simulate_csv
 
-from ncs import launcher
-from ncs.net import NetConfig, free_port, net_config, parse_loops
+from bus.net import NetConfig, free_port, net_config
+from ncs.launch import plan as launch_plan
 from schemas import keys
 from schemas import scenario as sc
 
@@ -50,7 +50,7 @@ MAINS = {
     "plant_node": "plant_node.node",
     "controller_node": "controller_node.node",
     "ncs.recorder": "ncs.recorder",
-    "ncs.router": "ncs.router",
+    "bus.router": "bus.router",
 }
 ROLE_OF_MODULE = {
     "scheduler": "scheduler",
@@ -166,7 +166,7 @@ def test_every_command_is_accepted_by_its_process_parser(compose, scenario) -> N
         assert net == NetConfig(connect=(ROUTER_ENDPOINT,), listen=(), mode="client"), name
         assert args.zenoh_config == WAIT_CONFIG, name
         assert (ROOT / args.zenoh_config).is_file(), name
-        parse_loops(args.loops, [lp.name for lp in scenario.loops])
+        scenario.select(sc.parse_loop_list(args.loops))
 
 
 def test_router_command_is_a_zenohd_command(compose) -> None:
@@ -179,7 +179,7 @@ def test_router_command_is_a_zenohd_command(compose) -> None:
 
 
 def test_commands_are_what_the_launcher_would_start(compose, scenario) -> None:
-    kids = launcher.plan(
+    kids = launch_plan.plan(
         scenario,
         run_id=RUN_ID,
         net=NetConfig(connect=(ROUTER_ENDPOINT,), listen=(), mode="client"),
@@ -208,7 +208,7 @@ def test_service_graph_matches_the_scenario(compose, scenario) -> None:
         roles.setdefault(role, []).append(name)
         if role in hosted:
             args = parse_with_real_parser(cmd[2], cmd[3:])
-            loops = parse_loops(args.loops, [lp.name for lp in scenario.loops])
+            loops = [lp.name for lp in scenario.select(sc.parse_loop_list(args.loops))]
             assert len(loops) == 1, f"{name}: one loop per container, got {loops}"
             assert name == f"{role}-{loops[0]}"
             hosted[role] += loops
@@ -300,7 +300,7 @@ def test_dockerignore_keeps_local_state_out() -> None:
 @pytest.mark.integration
 def test_compose_commands_run_the_scenario_on_loopback(compose, tmp_path) -> None:
     """The services' commands as local processes; the router comes up after them."""
-    from ncs.router import RouterProcess
+    from ncs.launch.router import RouterProcess
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "compose.mcap"

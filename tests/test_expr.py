@@ -24,7 +24,7 @@ import pytest
 from hypothesis import given, reject, settings
 from hypothesis import strategies as st
 
-from plant_node.expr_casadi import compile_scalar, compile_vector, to_casadi
+from dynamics.expr_casadi import compile_scalar, compile_vector, to_casadi
 from schemas.errors import ConfigError, ExprError
 from schemas.expr import (
     FUNCTIONS,

@@ -32,9 +32,9 @@ from pathlib import Path
 
 import pytest
 
-from ncs.mcapio import open_recording
-from ncs.net import NetConfig, free_port, open_session
-from ncs.router import RouterProcess
+from bus.net import NetConfig, free_port, open_session
+from ncs.launch.router import RouterProcess
+from ncs.recording.reader import open_recording
 from schemas import keys
 from schemas.messages import (
     ChannelEvent,
@@ -322,7 +322,7 @@ def test_garbage_flood_on_the_run_keys_is_rejected_and_recorded(router, tmp_path
 
 
 def _states_csv(recording: Path, ticks: int) -> list[str]:
-    from ncs.export import cmd_export
+    from ncs.commands.export import cmd_export
 
     dest = recording.with_suffix(".csv")
     cmd_export(argparse.Namespace(recording=recording, csv=str(dest)))
@@ -331,7 +331,7 @@ def _states_csv(recording: Path, ticks: int) -> list[str]:
 
 
 def _simulate_csv(tmp_path: Path, ticks: int) -> list[str]:
-    from ncs.cli import cmd_simulate
+    from ncs.commands.simulate import cmd_simulate
 
     dest = tmp_path / "simulate.csv"
     with contextlib.redirect_stdout(io.StringIO()):
@@ -365,18 +365,18 @@ def test_sigint_to_the_launcher_stops_the_run_and_finalises(router, tmp_path, mo
 
 
 def _launcher_handles_sigterm() -> bool:
-    """Whether ncs/launcher.py installs a SIGTERM handler (it had none when this was written)."""
+    """Whether `ncs run` installs a SIGTERM handler (it had none when this was written)."""
     import inspect
 
-    from ncs import launcher
+    from ncs.commands import run
 
-    return "SIGTERM" in inspect.getsource(launcher)
+    return "SIGTERM" in inspect.getsource(run)
 
 
 @pytest.mark.xfail(
     not _launcher_handles_sigterm(),
     strict=True,
-    reason="ncs/launcher.py has no SIGTERM handler: the launcher dies at once, "
+    reason="ncs run has no SIGTERM handler: the launcher dies at once, "
     "its children (own sessions) run on without it and nothing says why (bug "
     "reported with a patch)",
 )
@@ -405,7 +405,7 @@ def test_sigterm_to_the_launcher_stops_the_run_and_finalises(router, tmp_path, m
 
 
 def _child(name: str, code: str):
-    from ncs.launcher import Child
+    from ncs.launch.plan import Child
 
     proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
     return Child(name=name, argv=[], proc=proc)
@@ -416,7 +416,7 @@ def test_launcher_waits_for_a_recorder_that_is_still_writing(tmp_path, monkeypat
     """After the scheduler ends, a recorder still catching up (its file growing) is waited
     for past the idle limit; one whose file stopped growing is stopped after it. Real child
     processes stand in for the scheduler and the recorder; the limit is cut to 1 s."""
-    from ncs import launcher
+    from ncs.launch import launcher
 
     monkeypatch.setattr(launcher, "RECORDER_IDLE_S", 1.0)
     out = tmp_path / "run.mcap"

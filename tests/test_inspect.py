@@ -23,8 +23,9 @@ from mcap.records import Channel, Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from ncs import cli
-from ncs.inspect import FORMAT, inspect_recording, parse_window
-from ncs.mcapio import RecordingWriter
+from ncs.analysis.report import FORMAT, inspect_recording
+from ncs.commands.argtypes import tick_window as parse_window
+from ncs.recording.writer import RecordingWriter
 from schemas import keys
 from schemas.messages import (
     ChannelEventKind,

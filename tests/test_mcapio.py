@@ -11,7 +11,8 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from ncs.mcapio import RecordingWriter, open_recording
+from ncs.recording.reader import open_recording
+from ncs.recording.writer import RecordingWriter
 from schemas import keys
 from schemas import messages as m
 from schemas.errors import ProtocolError

@@ -1,4 +1,4 @@
-"""ncs.net's session settings, checked on real Zenoh sessions.
+"""bus.net's session settings, checked on real Zenoh sessions.
 
 Zenoh 1.10 ships with shared memory on: a message over 3 KiB goes through a 16 MiB pool in
 /dev/shm that the sender creates and every local receiver maps. Our sessions turn it off
@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 # two sessions of ours, one big put between them; prints "<received> <shm mappings>"
 CHILD = """
 import sys, threading, time
-from ncs.net import NetConfig, free_port, open_session
+from bus.net import NetConfig, free_port, open_session
 cf = sys.argv[1] or None
 port = free_port()
 a = open_session(NetConfig(listen=(f"tcp/127.0.0.1:{port}",)), config_file=cf)

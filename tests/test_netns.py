@@ -4,7 +4,7 @@ Every process of scenarios/round-robin.toml (router, scheduler, recorder, each p
 controller) runs in a network namespace of its own with its own address, ``10.77.0.<k>/24``
 on a veth pair to a bridge in the router's namespace (10.77.0.1). Nothing is routed out of
 these namespaces: none has a default route. The processes run with the very argv
-``ncs.launcher.plan`` builds (client mode to ``tcp/10.77.0.1:7447``, a fixed run id),
+``ncs.launch.plan.plan`` builds (client mode to ``tcp/10.77.0.1:7447``, a fixed run id),
 prefixed by ``ip netns exec NS``.
 
 1. lockstep: ``ncs export`` of the recording equals ``ncs simulate --csv`` byte for byte;
@@ -43,10 +43,10 @@ from pathlib import Path
 import pytest
 from busutil import export_csv, simulate_csv
 
-from ncs import launcher
-from ncs.mcapio import open_recording
-from ncs.net import NetConfig
-from ncs.router import RouterProcess
+from bus.net import NetConfig
+from ncs.launch import plan as launch_plan
+from ncs.launch.router import RouterProcess
+from ncs.recording.reader import open_recording
 from schemas import keys
 from schemas import scenario as sc
 from schemas.messages import ChannelEvent, ChannelEventKind, ControllerReply, Tick, decode
@@ -372,7 +372,7 @@ def run_in_lab(
 ) -> tuple[Path, Procs]:
     scenario = sc.load(SCENARIO)
     out = tmp_path / f"{run_id}.mcap"
-    kids = launcher.plan(
+    kids = launch_plan.plan(
         scenario,
         run_id=run_id,
         net=NetConfig(connect=(ROUTER_ENDPOINT,), listen=(), mode="client"),

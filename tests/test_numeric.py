@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from plant_node.numeric import NumericFunction, dense
+from dynamics.numeric import NumericFunction, dense
 
 
 def _plain(f: ca.Function, *args) -> list[np.ndarray]:

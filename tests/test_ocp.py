@@ -8,9 +8,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from controller_node.fsclf import certify, contraction_ratio, is_fsclf, make_V
+from controller_node.fsclf import certify, contraction_ratio, is_fsclf
 from controller_node.ocp import TERMINAL_WEIGHT, Ocp
-from plant_node.models import compile_model
+from dynamics.lyapunov import make_V
+from dynamics.models import compile_model
 from schemas import scenario as sc
 from schemas.messages import SolveStatus
 

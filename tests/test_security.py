@@ -1,6 +1,6 @@
 """Who may talk to a run: loopback by default, credentials and access control across hosts.
 
-* Defaults: every process listens on 127.0.0.1 only (ncs.net), the router too (ncs.router),
+* Defaults: every process listens on 127.0.0.1 only (bus.net), the router too (bus.router),
   and multicast scouting is off; a session opened with the defaults has no listening socket
   on any other address.
 * config/zenoh/router-auth.json5 (user/password from config/zenoh/credentials.txt, access
@@ -27,12 +27,11 @@ from pathlib import Path
 import pytest
 from busutil import export_csv, simulate_csv
 
-from ncs import net as ncsnet
-from ncs import router as ncsrouter
-from ncs.launcher import launch
-from ncs.mcapio import open_recording
-from ncs.net import NetConfig, free_port, open_session
-from ncs.router import RouterProcess
+from bus import net as ncsnet
+from bus.net import NetConfig, free_port, open_session
+from ncs.launch.launcher import launch
+from ncs.launch.router import RouterProcess
+from ncs.recording.reader import open_recording
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import ConfigError
@@ -65,19 +64,19 @@ def test_default_listen_endpoints_are_loopback() -> None:
     conf = ncsnet.zenoh_config(NetConfig())
     assert all(_is_loopback(e) for e in json.loads(conf.get_json("listen/endpoints")))
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
-    assert _is_loopback(ncsrouter.DEFAULT_LISTEN)
+    assert _is_loopback(ncsnet.DEFAULT_ROUTER_LISTEN)
 
 
 def test_router_listens_on_loopback_unless_told() -> None:
-    conf = ncsrouter.router_config()
+    conf = ncsnet.router_config()
     # Zenoh's own router default is tcp/[::]:7447 (every interface): not ours
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("mode")) == "router"
     # a configuration file without listen endpoints keeps the loopback default
-    conf = ncsrouter.router_config(config_file=str(CONFIG / "router-auth.json5"))
+    conf = ncsnet.router_config(config_file=str(CONFIG / "router-auth.json5"))
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
-    conf = ncsrouter.router_config(listen=["tcp/10.1.2.3:7447"])
+    conf = ncsnet.router_config(listen=["tcp/10.1.2.3:7447"])
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/10.1.2.3:7447"]
 
 

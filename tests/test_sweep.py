@@ -19,8 +19,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ncs import sweep
 from ncs.cli import main
+from ncs.sweep import metrics, points, runner, sequences, tomlwrite
 from schemas import scenario as sc
 from schemas.errors import ConfigError
 
@@ -114,18 +114,17 @@ def test_point_equals_separate_ncs_simulate(single_sweep, tmp_path, period):
     assert m["cost"] == math.fsum(v)
     assert m["max_abs_x"] == max(late)
     assert m["v0"] == v[0]
-    assert m["v_end"] == max(v[t] for t in sweep.end_window(T, period))
+    assert m["v_end"] == max(v[t] for t in metrics.end_window(T, period))
     assert m["underruns"] == status.count("underrun")
     assert m["solves"] == sum(s not in ("buffer", "underrun") for s in status)
     assert m["infeasible_solves"] == sum(s not in ("buffer", "underrun", "optimal")
                                          for s in status)
     # and the recording of the point holds the same run
     scen = sc.load(point["files"]["scenario"])
-    states, solves, infeasible, underruns = sweep.read_recording(
-        point["files"]["mcap"], scen)["reference"]
-    assert (solves, infeasible, underruns) == (m["solves"], m["infeasible_solves"],
-                                               m["underruns"])
-    assert [s.v for s in states] == v
+    states, counts = runner.read_recording(point["files"]["mcap"], scen)["reference"]
+    assert (counts.solves, counts.infeasible, counts.underruns) == (
+        m["solves"], m["infeasible_solves"], m["underruns"])
+    assert states.v.tolist() == v
 
 
 def test_text_table_states_the_criterion(tmp_path):
@@ -152,14 +151,14 @@ def test_keep_M_pins_the_block_length(tmp_path):
 
 def test_period_points_remake_schedule_and_M():
     scen = sc.load(THREE)
-    pts = sweep.period_points(scen, [3, 5], keep_M=["cart"])
+    pts = points.period_points(scen, [3, 5], keep_M=["cart"])
     s5 = sc.loads(pts[1].toml)
     assert s5.channel.slots == ((0,), (1,), (2,), (), ())
     assert {lp.name: lp.M for lp in s5.loops} == {"reference": 5, "cart": 3, "pendulum": 5}
     assert s5.loops[2].u_max == (30.0,) and s5.loops[0].plant.has_disturbance
     with pytest.raises(ConfigError, match="needs at least 3 slots"):
-        sweep.period_points(scen, [2])
-    sub = sc.loads(sweep.period_points(scen, [2], loops=["cart", "pendulum"])[0].toml)
+        points.period_points(scen, [2])
+    sub = sc.loads(points.period_points(scen, [2], loops=["cart", "pendulum"])[0].toml)
     assert [lp.name for lp in sub.loops] == ["cart", "pendulum"]
     assert sub.channel.slots == ((0,), (1,))
 
@@ -167,9 +166,9 @@ def test_period_points_remake_schedule_and_M():
 @pytest.mark.parametrize("path", sorted((ROOT / "scenarios").glob("*.toml")))
 def test_dump_toml_round_trips(path):
     data = tomllib.loads(path.read_text())
-    assert tomllib.loads(sweep.dump_toml(data)) == data
+    assert tomllib.loads(tomlwrite.dump_toml(data)) == data
     odd = {"run": {"ticks": 3}, "t": {"a b": [math.inf, -math.inf, 1e-300, "q\"\\ü"]}}
-    assert tomllib.loads(sweep.dump_toml(odd)) == odd
+    assert tomllib.loads(tomlwrite.dump_toml(odd)) == odd
 
 
 def test_bad_period_range_is_a_usage_error(tmp_path, capsys):
@@ -187,9 +186,9 @@ def brute_force(n: int, k_max: int, once: frozenset, primitive_only: bool) -> se
         for w in itertools.product(range(n), repeat=k):
             if set(w) != set(range(n)) or any(w.count(i) != 1 for i in once):
                 continue
-            if primitive_only and not sweep.primitive(w):
+            if primitive_only and not sequences.primitive(w):
                 continue
-            out.add(sweep.canonical_rotation(w))
+            out.add(sequences.canonical_rotation(w))
     return out
 
 
@@ -198,12 +197,12 @@ def brute_force(n: int, k_max: int, once: frozenset, primitive_only: bool) -> se
 def test_sequence_enumeration_complete_and_rotation_free(n, k_max, data):
     once = frozenset(data.draw(st.sets(st.integers(0, n - 1))))
     prim = data.draw(st.booleans())
-    seqs = sweep.access_sequences(n, k_max, once=once, primitive_only=prim)
+    seqs = sequences.access_sequences(n, k_max, once=once, primitive_only=prim)
     assert len(seqs) == len(set(seqs))
     classes = {frozenset(s[i:] + s[:i] for i in range(len(s))) for s in seqs}
     assert len(classes) == len(seqs)  # no two listed sequences are rotations of each other
     assert set(seqs) == brute_force(n, k_max, once, prim)  # complete
-    assert all(s == sweep.canonical_rotation(s) for s in seqs)
+    assert all(s == sequences.canonical_rotation(s) for s in seqs)
     assert [len(s) for s in seqs] == sorted(len(s) for s in seqs)
 
 
@@ -211,25 +210,25 @@ def test_sequence_enumeration_complete_and_rotation_free(n, k_max, data):
 def test_canonical_rotation_is_rotation_invariant(seq, r):
     r %= len(seq)
     rotated = seq[r:] + seq[:r]
-    assert sweep.canonical_rotation(seq) == sweep.canonical_rotation(rotated)
-    assert sorted(sweep.canonical_rotation(seq)) == sorted(seq)
+    assert sequences.canonical_rotation(seq) == sequences.canonical_rotation(rotated)
+    assert sorted(sequences.canonical_rotation(seq)) == sorted(seq)
 
 
 def test_sequence_counts_and_prune_rule():
     # necklaces of 3 colours using all of them: 2, 9, 30 for lengths 3, 4, 5 (OEIS A056283
     # counts 2, 9, 30, 91, ... for all necklaces; none of length <= 5 over 3 used colours
     # is periodic)
-    assert [sum(len(s) == k for s in sweep.access_sequences(3, 5, primitive_only=False))
+    assert [sum(len(s) == k for s in sequences.access_sequences(3, 5, primitive_only=False))
             for k in (3, 4, 5)] == [2, 9, 30]
     # with loop 1 fixed to once per period: 2^(k-1) - 2 per length
-    pruned = sweep.access_sequences(3, 8, once={1})
+    pruned = sequences.access_sequences(3, 8, once={1})
     assert [sum(len(s) == k for s in pruned) for k in range(3, 9)] == [2, 6, 14, 30, 62, 126]
-    assert (0, 1, 0, 1) in sweep.access_sequences(2, 4, primitive_only=False)
-    assert (0, 1, 0, 1) not in sweep.access_sequences(2, 4)
-    assert sweep.once_loops(sc.load(THREE), None) == [1]  # cart: Algorithm 1
-    assert sweep.once_loops(sc.load(THREE), None, keep_M=["cart"]) == []
+    assert (0, 1, 0, 1) in sequences.access_sequences(2, 4, primitive_only=False)
+    assert (0, 1, 0, 1) not in sequences.access_sequences(2, 4)
+    assert sequences.once_loops(sc.load(THREE), None) == [1]  # cart: Algorithm 1
+    assert sequences.once_loops(sc.load(THREE), None, keep_M=["cart"]) == []
     with pytest.raises(ConfigError, match="lower --max-period"):
-        sweep.access_sequences(4, 16)
+        sequences.access_sequences(4, 16)
 
 
 def test_sequence_ranking_reproducible_with_seed(tmp_path):
@@ -263,15 +262,15 @@ def test_sequence_ranking_reproducible_with_seed(tmp_path):
 
 
 def test_interrupt_keeps_finished_points(tmp_path):
-    points = sweep.period_points(sc.load(SINGLE), [3, 4, 5], ticks=12)
-    opts = sweep.RunOptions(out_dir=str(tmp_path), record=False)
+    pts = points.period_points(sc.load(SINGLE), [3, 4, 5], ticks=12)
+    opts = runner.RunOptions(out_dir=str(tmp_path), record=False)
     seen = []
 
     def on_done(res):
         seen.append(res)
         raise KeyboardInterrupt
 
-    outcome = sweep.run_points(points, opts, jobs=1, on_done=on_done)
+    outcome = runner.run_points(pts, opts, jobs=1, on_done=on_done)
     assert outcome.interrupted and [r.point.period for r in outcome.results] == [3]
 
 
@@ -305,7 +304,6 @@ def test_ctrl_c_with_two_jobs_prints_partial_table_and_exits_130(tmp_path):
 
 
 @pytest.mark.integration
-@pytest.mark.skipif(not sweep.bus_available(), reason="ncs run not available")
 def test_bus_point_equals_in_process(tmp_path):
     # one point (p = 2: infeasible solves to count), one real multi-process run
     base = ["sweep", str(SINGLE), "--period", "2", "--ticks", "20", "--json", "--no-plot"]

@@ -23,7 +23,8 @@ from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
 from ncs import cli
-from ncs.view import LiveLogger, Paths, block_bound
+from ncs.viz.live import LiveLogger
+from ncs.viz.style import Paths, block_bound
 from schemas import keys
 from schemas.messages import ChannelEventKind, ReplyKind, SolveStatus, decode
 

@@ -15,19 +15,17 @@ import logging
 import os
 import queue
 import signal
-import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
-from ncs.net import NetConfig, net_config, open_session, parse_loops
+from bus.net import NetConfig, open_session
 from schemas import keys
 from schemas import scenario as sc
-from schemas.errors import ConfigError, NcsError, ProtocolError, RunError
+from schemas.errors import ProtocolError, RunError
 from schemas.messages import (
     Batch,
     BatchEntry,
@@ -415,49 +413,3 @@ def _match(entry_key: str, want: str, filters: list[tuple[Any, type | None]]):
         if expr.intersects(ke):
             return schema or keys.KIND_SCHEMA[kind]
     return False
-
-
-def node_main(
-    args: Any,
-    *,
-    role: str,
-    serve: Callable[..., int],
-    hosts_loops: bool = False,
-) -> int:
-    """The ``main`` of every node process: load the scenario, open the node, serve, report.
-
-    ``serve(scenario=, loops=, node=)`` does the work; ``hosts_loops``: the node is named
-    after the loops of ``--loops`` it hosts (plants, controllers). Bad input exits 2, a
-    failed run 1, a stop before the run 130; a failure is also published as the node's
-    final status, so the recorder and the scheduler learn why.
-    """
-    logging.basicConfig(level=logging.INFO, format=f"%(levelname)s {role}: %(message)s")
-    try:
-        scenario = sc.load(args.scenario)
-        loops = parse_loops(getattr(args, "loops", None), [lp.name for lp in scenario.loops])
-        name = ""
-        if hosts_loops:
-            name = (
-                loops[0]
-                if len(loops) == 1
-                else "group-" + "-".join(str(scenario.loop(n).index) for n in loops)[:60]
-            )
-        with Node(
-            role=role,
-            name=name,
-            run_id=keys.check_run_id(args.run_id),
-            net=net_config(args),
-            config_file=args.zenoh_config,
-            exit_with_parent=args.exit_with_parent,
-        ) as node:
-            try:
-                return serve(scenario=scenario, loops=loops, node=node)
-            except Stop:
-                node.status(NodeState.FAILED, "interrupted before the run started")
-                return 130
-            except Exception as exc:
-                node.status(NodeState.FAILED, f"{type(exc).__name__}: {exc}")
-                raise
-    except NcsError as exc:
-        print(f"ncs-{role}: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, ConfigError) else 1

@@ -10,17 +10,16 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from ncs.mcapio import RecordingWriter
+from ncs.recording.writer import RecordingWriter
 from schemas import keys
 from schemas.messages import RunStart, RunStop
 from schemas.scenario import Scenario
+from schemas.versions import versions
 
 
 def run_metadata(
     scenario: Scenario, *, run_id: str, kind: str, mode: str, ticks: int, tick_period_ns: int = 0
 ) -> dict[str, dict[str, str]]:
-    from scheduler.node import versions
-
     return {
         "run": {
             "run_id": run_id,
@@ -64,8 +63,6 @@ class _SimRecording:
 def simulation_writer(path: Path | str, scenario: Scenario, *, ticks: int, run_id: str = "sim"):
     """``(recording, emit)`` for ``simulate(..., emit=emit, run_id=run_id)``: same layout as a
     bus run; ``recording.close()`` finalises the file."""
-    from scheduler.node import versions
-
     w = open_writer(
         path, run_metadata(scenario, run_id=run_id, kind="in-process", mode="lockstep", ticks=ticks)
     )

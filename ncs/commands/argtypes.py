@@ -36,3 +36,22 @@ def ratio(text: str) -> float:
     if not 0 < v < 1:
         raise argparse.ArgumentTypeError(f"expected a ratio in (0, 1), got {v}")
     return v
+
+
+def tick_window(text: str) -> tuple[int | None, int | None]:
+    """``"A:B"``, ``"A:"`` or ``":B"`` -> ticks ``(A, B)`` of the half-open window ``[A, B)``."""
+    a, sep, b = text.partition(":")
+    try:
+        if not sep:
+            raise ValueError
+        start = int(a) if a.strip() else None
+        end = int(b) if b.strip() else None
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a tick window A:B (A: or :B for open ends), got {text!r}"
+        ) from None
+    if start is not None and end is not None and end <= start:
+        raise argparse.ArgumentTypeError(f"window {text!r} is empty: B must be greater than A")
+    if (start is not None and start < 0) or (end is not None and end < 0):
+        raise argparse.ArgumentTypeError(f"window {text!r}: ticks are not negative")
+    return start, end

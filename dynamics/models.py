@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from plant_node.expr_casadi import compile_vector, to_casadi
-from plant_node.numeric import NumericFunction
+from dynamics.expr_casadi import compile_vector, to_casadi
+from dynamics.numeric import NumericFunction
 from schemas.errors import ConfigError
 from schemas.expr import parse
 from schemas.scenario import ModelSpec

@@ -22,6 +22,7 @@ from schemas.errors import ConfigError
 log = logging.getLogger(__name__)
 
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+DEFAULT_ROUTER_LISTEN = "tcp/127.0.0.1:7447"
 
 
 @dataclass(frozen=True)
@@ -121,17 +122,21 @@ def zenoh_config(net: NetConfig, *, config_file: str | None = None):
 _LOGGING = []
 
 
-def open_session(net: NetConfig, *, config_file: str | None = None):
-    """Open a Zenoh session; use as a context manager so it is always closed.
-
-    Zenoh's own warnings (links closed, leases expired) go to stderr, so they land in the
-    node's log next to ours (``RUST_LOG`` overrides the level).
-    """
+def _init_logging() -> None:
+    """Zenoh's own warnings (links closed, leases expired) go to stderr, so they land in the
+    node's log next to ours (``RUST_LOG`` overrides the level)."""
     import zenoh
 
     if not _LOGGING:
         zenoh.init_log_from_env_or("warn")
         _LOGGING.append(True)
+
+
+def open_session(net: NetConfig, *, config_file: str | None = None):
+    """Open a Zenoh session; use as a context manager so it is always closed."""
+    import zenoh
+
+    _init_logging()
     try:
         return zenoh.open(zenoh_config(net, config_file=config_file))
     except zenoh.ZError as exc:
@@ -144,11 +149,47 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
-def parse_loops(text: str | None, names: Sequence[str]) -> list[str]:
-    if not text:
-        return list(names)
-    chosen = [n.strip() for n in text.split(",") if n.strip()]
-    unknown = [n for n in chosen if n not in names]
-    if unknown:
-        raise ConfigError(f"--loops: unknown loop {unknown[0]!r} (loops: {', '.join(names)})")
-    return chosen
+def router_config(
+    *, listen: Sequence[str] = (), connect: Sequence[str] = (), config_file: str | None = None
+):
+    """The router's ``zenoh.Config``: the file (if any), then these settings over it."""
+    import zenoh
+
+    for e in (*listen, *connect):
+        check_endpoint(e)
+    try:
+        conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    except (zenoh.ZError, OSError) as exc:
+        raise ConfigError(f"--zenoh-config {config_file}: {exc}") from exc
+    conf.insert_json5("mode", json.dumps("router"))
+    # the file's listen endpoints count only if it sets them: Zenoh's own default for a
+    # router is tcp/[::]:7447, every interface, which is not ours
+    file_listen = conf.get_json("listen/endpoints")
+    if (
+        listen
+        or file_listen == zenoh.Config().get_json("listen/endpoints")
+        or not _has_endpoints(json.loads(file_listen or "null"))
+    ):
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen) or [DEFAULT_ROUTER_LISTEN]))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def _has_endpoints(value) -> bool:
+    """listen/endpoints is a list, or a per-mode dict {router: [...], peer: [...]}."""
+    if isinstance(value, dict):
+        value = value.get("router")
+    return bool(value)
+
+
+def open_router(conf):
+    """Open a Zenoh session in router mode with ``conf`` (from :func:`router_config`)."""
+    import zenoh
+
+    _init_logging()
+    try:
+        return zenoh.open(conf)
+    except zenoh.ZError as exc:
+        raise ConfigError(f"cannot start the router: {exc}") from exc

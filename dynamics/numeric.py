@@ -1,11 +1,9 @@
 """Calling a CasADi function on NumPy data without CasADi's Python-side conversions.
 
-A plain ``f(x, u, t)`` converts every argument to a ``DM`` and every result
-back, which costs 10-30 us per call whatever the function computes: more than
-the plant step itself, and ~140 us of a 190 us OCP solve (measured with the
-paper's OCP). :class:`NumericFunction` binds fixed NumPy buffers to a
-``casadi.FunctionBuffer`` once and then only copies numbers in and out (the
-plant step: 30 us -> 1 us). The same compiled function runs either way, so the
+A plain ``f(x, u, t)`` converts every argument to a ``DM`` and every result back, which
+costs more than a small function's own arithmetic (bench/README.md has the figures).
+:class:`NumericFunction` binds fixed NumPy buffers to a ``casadi.FunctionBuffer`` once and
+then only copies numbers in and out. The same compiled function runs either way, so the
 results are the same to the bit.
 
 Inputs and outputs are dense arrays: a function with a structurally sparse

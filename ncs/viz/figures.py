@@ -1,4 +1,4 @@
-"""``ncs plot RUN.mcap --loop NAME``: a static figure of a loop's states over ticks, for reports.
+"""A static figure of a loop's states over ticks, for reports.
 
 In the style of the paper's figures: every state component ``x_i(t)`` over the tick ``t``
 with its own marker (circle, square, triangle, ...) joined by thin lines; light vertical
@@ -10,15 +10,14 @@ pixels is exactly ``--size`` (default 1000x600, or 1000 x 320 per loop when comp
 
 from __future__ import annotations
 
-import argparse
 import logging
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ncs.inspect import LoopData, RunData, read_run
+from ncs.analysis.columns import LoopData, RunData, block_starts
+from ncs.analysis.run import read_run
 from schemas.errors import ConfigError
-from schemas.messages import ReplyKind
 
 log = logging.getLogger(__name__)
 
@@ -41,17 +40,6 @@ COMPARE_PANEL_HEIGHT_PX = 320
 DPI = 100
 
 
-def _block_starts(lp: LoopData) -> list[int]:
-    rp = lp.replies
-    return sorted(
-        {
-            t
-            for t, k, p in zip(rp.t.tolist(), rp.kind.tolist(), rp.problem, strict=True)
-            if k == ReplyKind.SEQUENCE and p == "OCP-1"
-        }
-    )
-
-
 def _panel(ax: Any, lp: LoopData, *, title: str, markers: bool = True) -> None:
     st = lp.states
     for i in range(st.x.shape[1] if st.x.ndim == 2 else 0):
@@ -67,7 +55,7 @@ def _panel(ax: Any, lp: LoopData, *, title: str, markers: bool = True) -> None:
             markeredgewidth=0.9,
             label=f"$x_{{{i + 1}}}$",
         )
-    for t in _block_starts(lp):
+    for t in block_starts(lp.replies).tolist():
         ax.axvline(t, color="0.85", linewidth=0.6, zorder=0)
     ax.axhline(0.0, color="0.6", linewidth=0.6, zorder=0)
     ax.set_title(title, fontsize=10)
@@ -134,51 +122,3 @@ def plot_recording(
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi)
     return out
-
-
-def _size(text: str) -> tuple[int, int]:
-    w, sep, h = text.lower().partition("x")
-    try:
-        size = int(w), int(h)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels, got {text!r}") from None
-    if not sep or min(size) < 50 or max(size) > 20000:
-        raise argparse.ArgumentTypeError(f"size {text!r} must be WxH with 50 <= W, H <= 20000")
-    return size
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser("plot", help="static figure of a loop's states (or several: --compare)")
-    p.add_argument("recording", type=Path, help="MCAP file written by ncs run or ncs simulate")
-    g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--loop", metavar="NAME", help="the loop to plot")
-    g.add_argument("--compare", metavar="A,B,...", help="several loops, one panel each")
-    p.add_argument(
-        "-o",
-        "--out",
-        type=Path,
-        metavar="FIG.png",
-        help="output file, .png/.svg/.pdf (default: RUN-<loop>.png beside RUN)",
-    )
-    p.add_argument(
-        "--size",
-        type=_size,
-        metavar="WxH",
-        help=f"figure size in pixels (default {DEFAULT_WIDTH_PX}x{DEFAULT_HEIGHT_PX};"
-        f" {DEFAULT_WIDTH_PX}x{COMPARE_PANEL_HEIGHT_PX} per loop with --compare)",
-    )
-    p.add_argument("--dpi", type=int, default=DPI, help=f"dots per inch (default {DPI})")
-    p.set_defaults(func=cmd_plot)
-
-
-def cmd_plot(args: argparse.Namespace) -> int:
-    loops = [args.loop] if args.loop else [n.strip() for n in args.compare.split(",") if n.strip()]
-    if not loops:
-        raise ConfigError("--compare: name at least one loop")
-    out = args.out or args.recording.with_name(f"{args.recording.stem}-{'+'.join(loops)}.png")
-    written = plot_recording(args.recording, loops, out, size_px=args.size, dpi=args.dpi)
-    print(f"wrote {written}")
-    return 0
-
-
-__all__ = ["figure", "plot_recording", "register"]

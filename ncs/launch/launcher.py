@@ -1,4 +1,4 @@
-"""``ncs run``: a scenario as separate processes over Zenoh, recorded to MCAP.
+"""Running a scenario as separate processes over Zenoh, recorded to MCAP (``ncs run``).
 
 The launcher validates the scenario (nothing starts on an error), opens the
 hub session every process connects to (peer mode on ``127.0.0.1`` with a
@@ -17,21 +17,21 @@ and the tail of its stderr.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import os
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ncs.net import NetConfig, check_endpoint, free_port, open_session
+from bus.net import NetConfig, free_port, open_session
+from ncs.launch.plan import Child, plan
+from ncs.progress import progress
 from schemas import keys
 from schemas import scenario as sc
-from schemas.errors import ConfigError, RunError
+from schemas.errors import ConfigError
 from schemas.messages import Tick, decode
 
 log = logging.getLogger(__name__)
@@ -39,21 +39,6 @@ log = logging.getLogger(__name__)
 STOP_GRACE_S = 10.0
 RECORDER_IDLE_S = STOP_GRACE_S + 5  # after the run: the recorder's file may not grow this long
 RECORDER_DRAIN_MAX_S = 300.0
-
-
-@dataclass
-class Child:
-    name: str
-    argv: list[str]
-    proc: subprocess.Popen | None = None
-    err_path: Path | None = None
-    started_ns: int = 0
-
-    def tail(self, lines: int = 15) -> str:
-        if self.err_path is None or not self.err_path.exists():
-            return ""
-        text = self.err_path.read_text(errors="replace").strip().splitlines()
-        return "\n".join(text[-lines:])
 
 
 @dataclass
@@ -68,151 +53,6 @@ class RunReport:
     message: str = ""
 
 
-def register(sub) -> None:
-    p = sub.add_parser("run", help="run a scenario as separate processes over Zenoh (MCAP)")
-    p.add_argument("scenario", type=Path)
-    p.add_argument("--out", type=Path, help="MCAP file (default runs/<scenario>.mcap)")
-    p.add_argument("--ticks", type=int, help="number of ticks (default: [run] ticks)")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), help="clock (default: [run] mode)")
-    p.add_argument("--tick-period", type=float, metavar="S", help="real time period (s)")
-    p.add_argument(
-        "--connect",
-        metavar="ENDPOINT",
-        help="use a Zenoh router (client mode), e.g. tcp/127.0.0.1:7447",
-    )
-    p.add_argument(
-        "--group",
-        action="store_true",
-        help="all plants in one process and all controllers in another",
-    )
-    p.add_argument(
-        "--hub",
-        choices=("peer", "router"),
-        default="peer",
-        help="the launcher's own session: a peer the nodes join as peers (default), or an "
-        "embedded Zenoh router the nodes join as clients (a star: one link per node)",
-    )
-    p.add_argument("--run-id", help="run id (default: a new unique one)")
-    p.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file for every process")
-    p.add_argument(
-        "--timeout",
-        type=float,
-        default=600.0,
-        metavar="S",
-        help="give up on a run that has not ended after this long (600)",
-    )
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument(
-        "--rerun",
-        nargs="?",
-        const="spawn",
-        metavar="URL",
-        help="stream the run live to a Rerun viewer (spawned, or at URL such as "
-        "rerun+http://127.0.0.1:9876/proxy); fed by the recorder, so it cannot "
-        "change the loops' timing",
-    )
-    p.set_defaults(func=cmd_run)
-
-
-def cmd_run(args: argparse.Namespace) -> int:
-    scenario = sc.load(args.scenario)  # errors: exit 2 before any process starts
-    for w in scenario.warnings:
-        log.warning("%s", w)
-    if args.ticks is not None and args.ticks < 1:
-        raise ConfigError(f"--ticks must be >= 1, got {args.ticks}")
-    if args.connect:
-        check_endpoint(args.connect)
-    out = args.out or Path("runs") / f"{Path(args.scenario).stem}.mcap"
-
-    def on_term(signum: int, _frame: object) -> None:  # SIGTERM ends the run like Ctrl-C
-        raise KeyboardInterrupt(signal.Signals(signum).name)
-
-    previous = signal.signal(signal.SIGTERM, on_term)
-    try:
-        rep = launch(
-            scenario,
-            out=out,
-            ticks=args.ticks,
-            mode=args.mode,
-            tick_period=args.tick_period,
-            connect=args.connect,
-            group=args.group,
-            run_id=args.run_id,
-            zenoh_config=args.zenoh_config,
-            timeout_s=args.timeout,
-            progress=not args.no_progress,
-            rerun=args.rerun,
-            hub_mode=args.hub,
-        )
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    if rep.returncode == 0:
-        print(
-            f"ncs run: {rep.ticks_seen} ticks of {len(scenario.loops)} loops in "
-            f"{rep.wall_s:.2f} s (start-up {rep.startup_s:.2f} s), recorded {rep.out}"
-        )
-    else:
-        print(f"ncs run: {rep.message}", file=sys.stderr)
-    return rep.returncode
-
-
-def _node_argv(
-    module: str,
-    scenario_path: str,
-    run_id: str,
-    net: NetConfig,
-    extra: list[str],
-    zenoh_config: str | None,
-) -> list[str]:
-    argv = [
-        sys.executable,
-        "-m",
-        module,
-        "--scenario",
-        scenario_path,
-        "--run-id",
-        run_id,
-        *net.argv(),
-        *extra,
-    ]
-    if zenoh_config:
-        argv += ["--zenoh-config", zenoh_config]
-    return argv
-
-
-def plan(
-    scenario: sc.Scenario,
-    *,
-    run_id: str,
-    net: NetConfig,
-    out: Path,
-    ticks: int,
-    mode: str,
-    tick_period: float | None,
-    group: bool,
-    zenoh_config: str | None = None,
-    rerun: str | None = None,
-) -> list[Child]:
-    """The processes of a run, in start order (recorder first, scheduler last)."""
-    path = scenario.path
-    names = [lp.name for lp in scenario.loops]
-    common = dict(scenario_path=path, run_id=run_id, net=net, zenoh_config=zenoh_config)
-    rec = ["--out", str(out), "--ticks", str(ticks), "--clock", mode]
-    if rerun:
-        rec += ["--rerun", rerun]
-    kids = [Child("recorder", _node_argv("ncs.recorder", extra=rec, **common))]
-    groups = [names] if group else [[n] for n in names]
-    for role, module in (("plant", "plant_node"), ("controller", "controller_node")):
-        for g in groups:
-            label = f"{role}/{g[0]}" if len(g) == 1 else f"{role}/all"
-            kids.append(Child(label, _node_argv(module, extra=["--loops", ",".join(g)], **common)))
-    sched = ["--ticks", str(ticks), "--clock", mode]
-    if tick_period:
-        sched += ["--tick-period", str(tick_period)]
-    kids.append(Child("scheduler", _node_argv("scheduler", extra=sched, **common)))
-    return kids
-
-
 def launch(
     scenario: sc.Scenario,
     *,
@@ -225,7 +65,7 @@ def launch(
     run_id: str | None = None,
     zenoh_config: str | None = None,
     timeout_s: float = 600.0,
-    progress: bool = False,
+    show_progress: bool = False,
     env: dict[str, str] | None = None,
     port: int | None = None,
     hub_mode: str | None = None,
@@ -256,7 +96,7 @@ def launch(
     t_start = time.monotonic()
     ticks_seen = [-1]
     first_tick = [0.0]
-    bar = _bar(ticks) if progress else None
+    bar = progress(ticks, "ncs run", disabled=not show_progress)
 
     def on_tick(sample) -> None:
         try:
@@ -267,8 +107,7 @@ def launch(
             first_tick[0] = time.monotonic()
         ticks_seen[0] = max(ticks_seen[0], t)
         if bar is not None:
-            bar.n = t + 1
-            bar.refresh()
+            bar.set(t + 1)
 
     child_env = dict(os.environ, **(env or {}))
     child_env.setdefault("PYTHONUNBUFFERED", "1")
@@ -450,15 +289,3 @@ def _stop_all(kids: list[Child], first: tuple[str, ...] = ()) -> None:
             except ProcessLookupError:
                 pass
             k.proc.wait(timeout=5)
-
-
-def _bar(total: int):
-    if not sys.stderr.isatty():
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc="ncs run", unit="tick", leave=False, file=sys.stderr)
-
-
-def run_error(rep: RunReport) -> RunError:
-    return RunError(rep.message)

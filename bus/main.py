@@ -1,0 +1,62 @@
+"""The ``main`` every node process shares: load the scenario, open the node, serve, report."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable
+from typing import Any
+
+from bus.net import net_config
+from bus.node import Node, Stop
+from schemas import keys
+from schemas import scenario as sc
+from schemas.errors import EXIT_INTERRUPTED, NcsError, exit_code
+from schemas.messages import NodeState
+
+
+def node_main(
+    args: Any,
+    *,
+    role: str,
+    serve: Callable[..., int],
+    hosts_loops: bool = False,
+) -> int:
+    """The ``main`` of every node process: load the scenario, open the node, serve, report.
+
+    ``serve(scenario=, loops=, node=)`` does the work; ``hosts_loops``: the node is named
+    after the loops of ``--loops`` it hosts (plants, controllers). Bad input exits 2, a
+    failed run 1, a stop before the run 130; a failure is also published as the node's
+    final status, so the recorder and the scheduler learn why.
+    """
+    logging.basicConfig(level=logging.INFO, format=f"%(levelname)s {role}: %(message)s")
+    try:
+        scenario = sc.load(args.scenario)
+        names = sc.parse_loop_list(getattr(args, "loops", None))
+        loops = [lp.name for lp in scenario.select(names)]
+        name = ""
+        if hosts_loops:
+            name = (
+                loops[0]
+                if len(loops) == 1
+                else "group-" + "-".join(str(scenario.loop(n).index) for n in loops)[:60]
+            )
+        with Node(
+            role=role,
+            name=name,
+            run_id=keys.check_run_id(args.run_id),
+            net=net_config(args),
+            config_file=args.zenoh_config,
+            exit_with_parent=args.exit_with_parent,
+        ) as node:
+            try:
+                return serve(scenario=scenario, loops=loops, node=node)
+            except Stop:
+                node.status(NodeState.FAILED, "interrupted before the run started")
+                return EXIT_INTERRUPTED
+            except Exception as exc:
+                node.status(NodeState.FAILED, f"{type(exc).__name__}: {exc}")
+                raise
+    except NcsError as exc:
+        print(f"ncs-{role}: {exc}", file=sys.stderr)
+        return exit_code(exc)

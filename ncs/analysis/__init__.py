@@ -1,0 +1,9 @@
+"""Reading runs back and saying what they did.
+
+``columns``  a run's messages as numpy columns (the one in-memory form)
+``run``      the one reader: an MCAP file into columns
+``counts``   solves, infeasible solves, underruns: counted in one place
+``report``   the ``ncs inspect`` report (JSON, with its stable keys)
+``text``     the report as text
+``table``    the per-tick CSV of ``simulate --csv`` and ``export``
+"""

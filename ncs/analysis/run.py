@@ -1,0 +1,228 @@
+"""The one reader of a recording: an MCAP file in one pass into :class:`RunData` columns.
+
+Damaged files: a recording without footer (writer killed, e.g. SIGKILL) or with a damaged
+chunk is read as far as it is intact; ``truncated`` is set and ``warnings`` says where reading
+stopped. A file that is not MCAP raises :class:`~schemas.errors.ProtocolError` (exit code 2
+from the command line), a missing file :class:`~schemas.errors.ConfigError` (also 2).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Collection
+from typing import Any
+
+from ncs.analysis.columns import (
+    LoopData,
+    RunData,
+    TopicData,
+    _empty_replies,
+    _empty_states,
+    _events,
+    _first,
+    _no_gc,
+    _replies,
+    _states,
+    _ticks,
+)
+from ncs.recording.reader import open_recording
+from schemas import keys
+from schemas import scenario as sc
+from schemas.errors import ConfigError, NcsError, ProtocolError
+
+log = logging.getLogger(__name__)
+
+ALL_KINDS = frozenset({"tick", "reply", "state", "channel_event", "run_start", "run_stop"})
+"""Message kinds :func:`read_run` decodes by default (measurements and Apply are counted)."""
+
+
+def _file_layout(path: str, summary_ok: bool) -> tuple[list[str], dict[str, str]]:
+    """Chunk compressions and topic -> message encoding, from the summary or by streaming."""
+    from mcap.reader import SeekingReader
+    from mcap.records import Channel, Chunk
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    compression: set[str] = set()
+    encoding: dict[str, str] = {}
+    with open(path, "rb") as f:
+        if summary_ok:
+            try:
+                summary = SeekingReader(f).get_summary()
+            except Exception:  # the Recording already warned about the summary
+                summary = None
+            if summary is not None and summary.chunk_indexes:
+                compression = {ci.compression for ci in summary.chunk_indexes}
+                encoding = {ch.topic: ch.message_encoding for ch in summary.channels.values()}
+                return sorted(compression), encoding
+            f.seek(0)
+        try:  # the recording's warnings already say where and why this stops
+            for record in StreamReader(f, emit_chunks=True, validate_crcs=False).records:
+                if isinstance(record, Chunk):
+                    compression.add(record.compression)
+                    for inner in breakup_chunk(record):
+                        if isinstance(inner, Channel):
+                            encoding[inner.topic] = inner.message_encoding
+                elif isinstance(record, Channel):
+                    encoding[record.topic] = record.message_encoding
+        except Exception as exc:
+            log.debug("%s: layout scan stopped: %s", path, exc)
+    return sorted(compression), encoding
+
+
+def _classify(topic: str, schema: str) -> TopicData:
+    try:
+        _run, kind, name = keys.parse(topic)
+    except ProtocolError:
+        return TopicData(topic, schema, None, None)
+    expected = keys.KIND_SCHEMA.get(kind)
+    if expected is None or expected.schema_name != schema:  # type: ignore[attr-defined]
+        return TopicData(topic, schema, None, name)  # e.g. raw bytes kept on <key>/_invalid
+    return TopicData(topic, schema, kind, name)
+
+
+def _scenario(
+    metadata: dict[str, dict[str, str]], run_start: Any | None, path: str, warnings: list[str]
+) -> sc.Scenario | None:
+    text = metadata.get("scenario", {}).get("toml")
+    if text is None and run_start is not None and run_start.scenario_toml:
+        text = run_start.scenario_toml
+    if text is None:
+        warnings.append(f"{path}: no scenario in the metadata: algorithm, M, N and c unknown")
+        return None
+    try:
+        return sc.loads(text, source=f"{path} (scenario metadata)")
+    except NcsError as exc:
+        warnings.append(f"scenario in the metadata is not valid: {exc}")
+        return None
+
+
+def read_run(
+    path: str | os.PathLike[str],
+    *,
+    kinds: Collection[str] = ALL_KINDS,
+    loops: Collection[str] | None = None,
+) -> RunData:
+    """Read a recording in one pass into :class:`RunData`.
+
+    ``kinds`` are the message kinds to decode (keys of :data:`schemas.keys.KIND_SCHEMA`);
+    every message is counted. ``loops`` limits which loops' states and replies are decoded.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise ConfigError(f"{path}: no such file")
+    try:
+        rec = open_recording(path)
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror or exc}") from None
+    metadata = rec.metadata()
+    topics: dict[str, TopicData] = {}
+    n = 0
+    stop_warning: str | None = None
+    with _no_gc():
+        it = rec.iter(log_time_order=False)
+        try:
+            for topic, schema, log_ns, data in it:
+                td = topics.get(topic)
+                if td is None:
+                    td = topics[topic] = _classify(topic, schema)
+                td.data.append(data)
+                td.log_ns.append(log_ns)
+                n += 1
+        except ProtocolError as exc:  # a damaged chunk in an indexed file: keep what came before
+            stop_warning = f"{exc}: stopped reading there; the {n} messages before it are kept"
+            log.warning("%s", stop_warning)
+        warnings = list(rec.warnings)
+        truncated = rec.truncated
+        if stop_warning is not None:
+            warnings.append(stop_warning)
+            truncated = True
+        compression, encodings = _file_layout(path, summary_ok=not rec.truncated)
+        for td in topics.values():
+            td.encoding = encodings.get(td.topic, "")
+        by_kind: dict[str, list[TopicData]] = {}
+        for td in topics.values():
+            if td.kind is not None:
+                by_kind.setdefault(td.kind, []).append(td)
+        run_start = (
+            _first("ncs.v1.RunStart", by_kind.get("run_start", []))
+            if "run_start" in kinds
+            else None
+        )
+        run_stop = (
+            _first("ncs.v1.RunStop", by_kind.get("run_stop", [])) if "run_stop" in kinds else None
+        )
+        scenario = _scenario(metadata, run_start, path, warnings)
+        run_meta = metadata.get("run", {})
+        run_id = run_meta.get("run_id") or (run_start.run_id if run_start is not None else None)
+        # loop names in index order: RunStart, metadata, scenario; then what the topics say
+        if run_start is not None and len(run_start.loops):
+            names = list(run_start.loops)
+        elif run_meta.get("loops"):
+            names = run_meta["loops"].split(",")
+        elif scenario is not None:
+            names = [lp.name for lp in scenario.loops]
+        else:
+            names = []
+        loop_topics: dict[str, dict[str, list[TopicData]]] = {}
+        for kind in ("state", "reply", "measurement"):
+            for td in by_kind.get(kind, []):
+                loop_topics.setdefault(td.name or "", {}).setdefault(kind, []).append(td)
+        specs = {lp.name: lp for lp in scenario.loops} if scenario is not None else {}
+        index_of = {name: i for i, name in enumerate(names)}
+        loop_data: dict[str, LoopData] = {}
+        for name in [*names, *sorted(set(loop_topics) - set(names))]:
+            if loops is not None and name not in loops:
+                continue
+            tk = loop_topics.get(name, {})
+            if "state" in kinds and tk.get("state"):
+                states, carried = _states(tk["state"], warnings)
+            else:
+                states, carried = _empty_states(), []
+            replies = (
+                _replies(tk["reply"])
+                if "reply" in kinds and tk.get("reply")
+                else (_empty_replies())
+            )
+            index = index_of.get(name, carried[0] if carried else -1)
+            loop_data[name] = LoopData(
+                name=name,
+                index=index,
+                spec=specs.get(name),
+                states=states,
+                replies=replies,
+                topics={k: v[0].topic for k, v in tk.items()},
+            )
+        ticks = _ticks(by_kind.get("tick", [])) if "tick" in kinds else _ticks([])
+        events = (
+            _events(by_kind.get("channel_event", [])) if "channel_event" in kinds else _events([])
+        )
+    start_ns = min((min(td.log_ns) for td in topics.values() if td.log_ns), default=None)
+    end_ns = max((max(td.log_ns) for td in topics.values() if td.log_ns), default=None)
+    prefix = f"{keys.ROOT}/{run_id}" if run_id else _common_prefix(topics)
+    return RunData(
+        path=path,
+        size_bytes=rec.size_bytes,
+        truncated=truncated,
+        warnings=warnings,
+        compression=compression,
+        metadata=metadata,
+        run_id=run_id,
+        prefix=prefix,
+        scenario=scenario,
+        run_start=run_start,
+        run_stop=run_stop,
+        topics=topics,
+        loops=dict(sorted(loop_data.items(), key=lambda kv: (kv[1].index < 0, kv[1].index))),
+        ticks=ticks,
+        events=events,
+        messages=n,
+        start_ns=start_ns,
+        end_ns=end_ns,
+    )
+
+
+def _common_prefix(topics: dict[str, TopicData]) -> str | None:
+    parts = {"/".join(t.split("/")[:2]) for t in topics if t.startswith(keys.ROOT + "/")}
+    return parts.pop() if len(parts) == 1 else None
+

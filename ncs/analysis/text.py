@@ -1,0 +1,128 @@
+"""The human text of an ``ncs inspect`` report (:func:`ncs.analysis.report.summarize`)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+# --------------------------------------------------------------------------- text
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024  # type: ignore[assignment]
+    return f"{n} B"  # pragma: no cover
+
+
+def _g(v: float | None, fmt: str = ".3g") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def _pct(d: dict[str, float | None], unit: str) -> str:
+    if d["max"] is None:
+        return "-"
+    return f"p50 {d['p50']:.3g} / p95 {d['p95']:.3g} / max {d['max']:.3g} {unit}"
+
+
+def format_text(report: dict[str, Any]) -> str:
+    """The human summary of a report from :func:`summarize`."""
+    f = report["file"]
+    lines: list[str] = []
+    for w in f["warnings"]:
+        lines.append(f"WARNING: {w}")
+    if f["truncated"]:
+        lines.append(
+            "WARNING: the file is truncated or damaged: the numbers below cover only "
+            "its intact part"
+        )
+    if lines:
+        lines.append("")
+    comp = ", ".join(c or "none" for c in f["compression"]) or "-"
+    done = report["ticks_done"]
+    ticks = f"{report['ticks']}"
+    if report["ticks_planned"] is not None:
+        ticks += f" of {report['ticks_planned']} planned"
+    if report["stop_reason"] is not None:
+        ticks += f" (stopped: {report['stop_reason']}, {done} done)"
+    else:
+        ticks += " (no RunStop recorded)"
+    head = [
+        ("File", f"{f['path']}"),
+        (
+            "Size",
+            f"{_size(f['size_bytes'])} ({f['size_bytes']} bytes), compression {comp}"
+            f"{', TRUNCATED' if f['truncated'] else ''}",
+        ),
+        ("Run id", f"{report['run_id'] or '-'} ({report['kind'] or '?'})"),
+        ("Scenario", f"{report['scenario'] or '-'} (seed {_g(report['seed'], 'd')})"),
+        (
+            "Mode",
+            (report["mode"] or "-")
+            + (
+                f", tick period {report['tick_period_ns'] / 1e6:g} ms"
+                if report["mode"] == "realtime" and report["tick_period_ns"]
+                else ""
+            ),
+        ),
+        ("Ticks", ticks),
+        ("Wall duration", f"{report['wall_duration_s']:.3f} s"),
+        (
+            "Messages",
+            f"{report['messages']}"
+            + (
+                f" ({report['invalid_messages']} invalid, kept raw on */_invalid)"
+                if report["invalid_messages"]
+                else ""
+            ),
+        ),
+        ("Versions", ", ".join(f"{k} {v}" for k, v in sorted(report["versions"].items())) or "-"),
+    ]
+    lines += [f"{k + ':':<15} {v}" for k, v in head]
+    lines.append("")
+    width = max((len(t) for t in report["topics"]), default=5)
+    lines.append(f"Topics: {len(report['topics'])}")
+    lines.append(f"  {'topic':<{width}}  {'count':>7}  {'rate/s':>8}  {'schema':<22} encoding")
+    for name, t in report["topics"].items():
+        bad = f"  ({t['undecodable']} undecodable)" if t["undecodable"] else ""
+        lines.append(
+            f"  {name:<{width}}  {t['count']:>7}  {_g(t['rate_hz'], '8.1f'):>8}  "
+            f"{t['schema'] or '-':<22} {t['encoding'] or '-'}{bad}"
+        )
+    ch = report["channel"]
+    ev = ", ".join(f"{k.lower()} {v}" for k, v in ch["events"].items() if v) or "none"
+    lines += ["", f"Channel events: {ev}"]
+    realtime = report["mode"] == "realtime"
+    for name, lp in report["loops"].items():
+        w = lp["window"]
+        win = (
+            f"t >= {w['start_tick']}"
+            if w["end_tick"] is None
+            else (f"{w['start_tick']} <= t < {w['end_tick']}")
+        )
+        mx = "[" + ", ".join(f"{v:.3g}" for v in lp["max_abs_x"]) + "]"
+        lines += [
+            "",
+            f"Loop {name} (index {lp['index']}): algorithm {_g(lp['algorithm'], 'd')}, "
+            f"M {_g(lp['M'], 'd')}, N {_g(lp['N'], 'd')}, c {_g(lp['c'])}",
+            f"  grants       {lp['grants']} granted: {lp['grants_used']} used, "
+            f"{lp['grants_idle']} left unused",
+            f"  sequences    {lp['sequences_sent']} sent, {lp['dropped']} dropped, "
+            f"{lp['delayed']} delayed, {lp['stale_sequences']} stale",
+            f"  underruns    {lp['underruns']} (fallback zero {lp['fallback_zero']}, "
+            f"hold {lp['fallback_hold']}) in {lp['states']} ticks",
+            f"  solves       {lp['solves']}, {lp['infeasible_solves']} infeasible; "
+            f"solver time {_pct(lp['solver_time_ms'], 'ms')}",
+            f"  max |x_i|    {mx} over {win}",
+            f"  cost         sum V(x(t)) = {lp['cost']:.6g} ({lp['cost_in_window']:.6g} over "
+            f"the window); final V = {_g(lp['final_v'])} at t = {_g(lp['final_tick'], 'd')}",
+        ]
+        if lp["diverged_at"] is not None:
+            lines.append(f"  DIVERGED     the state is not finite from t = {lp['diverged_at']} on")
+        if realtime or lp["deadline_misses"]:
+            lines.append(
+                f"  deadlines    {lp['deadline_misses']} missed; lateness "
+                f"{_pct(lp['lateness_ms'], 'ms')}"
+            )
+    return "\n".join(lines)
+

@@ -1,0 +1,28 @@
+"""``ncs export RUN.mcap --csv PATH|-``: a recording's plant states as the simulate CSV."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ncs.analysis.run import read_run
+from ncs.analysis.table import write_csv
+from schemas.errors import EXIT_OK
+
+
+def register(sub) -> None:
+    p = sub.add_parser("export", help="export a recorded run (bus or in-process) as CSV")
+    p.add_argument("recording", type=Path, help="MCAP file written by ncs run or ncs simulate")
+    p.add_argument(
+        "--csv",
+        required=True,
+        metavar="PATH",
+        help="CSV file ('-' = stdout), columns as ncs simulate --csv",
+    )
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    run = read_run(args.recording, kinds={"state", "run_start"})
+    write_csv(args.csv, [(lp.index, name, lp.states) for name, lp in run.loops.items()])
+    return EXIT_OK

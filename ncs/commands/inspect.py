@@ -1,0 +1,45 @@
+"""``ncs inspect RUN.mcap``: a recording's header, topics and per-loop figures (``--json``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from ncs.analysis.report import inspect_recording, json_safe
+from ncs.analysis.text import format_text
+from ncs.commands.argtypes import tick_window
+
+# --------------------------------------------------------------------------- command line
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("inspect", help="summarise a recording: topics, channel, loops (--json)")
+    p.add_argument("recording", type=Path, help="MCAP file written by ncs run or ncs simulate")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print one JSON object (format ncs-inspect/1, see ncs/analysis/report.py)",
+    )
+    p.add_argument(
+        "--window",
+        type=tick_window,
+        metavar="A:B",
+        help="ticks A <= t < B for max |x_i| (default: t >= M, after the first "
+        "block); A: or :B leave an end open",
+    )
+    p.set_defaults(func=cmd_inspect)
+
+
+def cmd_inspect(args: argparse.Namespace, *, out: Callable[[str], Any] | None = None) -> int:
+    report = inspect_recording(args.recording, window=args.window)
+    write = out or (lambda s: print(s, file=sys.stdout))
+    write(
+        json.dumps(json_safe(report), indent=2, allow_nan=False)
+        if args.json
+        else format_text(report)
+    )
+    return 0

@@ -1,0 +1,106 @@
+"""``ncs run SCENARIO``: a scenario as separate processes over Zenoh, recorded to MCAP."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from pathlib import Path
+
+from bus.net import check_endpoint
+from ncs.launch.launcher import launch
+from schemas import scenario as sc
+from schemas.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="run a scenario as separate processes over Zenoh (MCAP)")
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--out", type=Path, help="MCAP file (default runs/<scenario>.mcap)")
+    p.add_argument("--ticks", type=int, help="number of ticks (default: [run] ticks)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), help="clock (default: [run] mode)")
+    p.add_argument("--tick-period", type=float, metavar="S", help="real time period (s)")
+    p.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        help="use a Zenoh router (client mode), e.g. tcp/127.0.0.1:7447",
+    )
+    p.add_argument(
+        "--group",
+        action="store_true",
+        help="all plants in one process and all controllers in another",
+    )
+    p.add_argument(
+        "--hub",
+        choices=("peer", "router"),
+        default="peer",
+        help="the launcher's own session: a peer the nodes join as peers (default), or an "
+        "embedded Zenoh router the nodes join as clients (a star: one link per node)",
+    )
+    p.add_argument("--run-id", help="run id (default: a new unique one)")
+    p.add_argument("--zenoh-config", metavar="JSON5", help="Zenoh config file for every process")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="give up on a run that has not ended after this long (600)",
+    )
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--rerun",
+        nargs="?",
+        const="spawn",
+        metavar="URL",
+        help="stream the run live to a Rerun viewer (spawned, or at URL such as "
+        "rerun+http://127.0.0.1:9876/proxy); fed by the recorder, so it cannot "
+        "change the loops' timing",
+    )
+    p.set_defaults(func=cmd_run)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    scenario = sc.load(args.scenario)  # errors: exit 2 before any process starts
+    for w in scenario.warnings:
+        log.warning("%s", w)
+    if args.ticks is not None and args.ticks < 1:
+        raise ConfigError(f"--ticks must be >= 1, got {args.ticks}")
+    if args.connect:
+        check_endpoint(args.connect)
+    out = args.out or Path("runs") / f"{Path(args.scenario).stem}.mcap"
+
+    def on_term(signum: int, _frame: object) -> None:  # SIGTERM ends the run like Ctrl-C
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        rep = launch(
+            scenario,
+            out=out,
+            ticks=args.ticks,
+            mode=args.mode,
+            tick_period=args.tick_period,
+            connect=args.connect,
+            group=args.group,
+            run_id=args.run_id,
+            zenoh_config=args.zenoh_config,
+            timeout_s=args.timeout,
+            show_progress=not args.no_progress,
+            rerun=args.rerun,
+            hub_mode=args.hub,
+        )
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if rep.returncode == 0:
+        print(
+            f"ncs run: {rep.ticks_seen} ticks of {len(scenario.loops)} loops in "
+            f"{rep.wall_s:.2f} s (start-up {rep.startup_s:.2f} s), recorded {rep.out}"
+        )
+    else:
+        print(f"ncs run: {rep.message}", file=sys.stderr)
+    return rep.returncode
+
+

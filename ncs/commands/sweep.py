@@ -1,0 +1,172 @@
+"""``ncs sweep``: which schedule period, which periodic access sequence keeps every loop stable?
+
+Answered with runs, not guesses: see ``ncs sweep --help`` (:data:`HELP`) and the
+:mod:`ncs.sweep` package. Library code logs; only :func:`cmd_sweep` prints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from ncs.commands.argtypes import nonneg_int, positive_int
+from ncs.commands.argtypes import ratio as ratio_arg
+from ncs.commands.common import load_scenario
+from ncs.progress import progress
+from ncs.sweep.metrics import DEFAULT_SETTLE
+from ncs.sweep.points import parse_period_range, period_points, pinned, sequence_points
+from ncs.sweep.sequences import access_sequences, once_loops
+from schemas import scenario as sc
+from schemas.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, ConfigError
+
+log = logging.getLogger(__name__)
+
+HELP = """\
+Runs, not guesses: which schedule period (or periodic access sequence) keeps every loop stable,
+at what cost. Each point is written as DIR/<label>.toml (re-run it with `ncs simulate`), run, and
+recorded to DIR/<label>.mcap; DIR/sweep.png plots cost and deviation against the period.
+
+--period A..B: the channel becomes round-robin over the loops with p slots (idle slots where p
+exceeds what the loops need, capacity as in the scenario); M of every Algorithm 1 and 2 loop
+follows the period (M = p) unless --keep-M pins it (--keep-M all, or --keep-M a,b: the scenario's
+M for those loops). Algorithm 3 loops keep their N.
+
+--sequences --max-period K: every access sequence of lengths L..K over the L loops (one loop per
+slot, each loop at least once, up to rotation), M = the length; ranked by total cost. Pruning
+(--no-prune switches it off): (1) a sequence that repeats a shorter one is the same schedule and
+runs once, at its root length; (2) Algorithm 1 loops and Algorithm 2 loops on their exact,
+undisturbed model (with M following the period) appear exactly once per period, since a second
+grant inside their block stays unused.
+
+Stable verdict: max V over the last period-aligned window of the run <= SETTLE * V(x(0))
+(--settle, default 1e-3); infeasible solves do not enter it. Ctrl-C keeps the finished points,
+prints their table and exits 130."""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sweep", help="sweep schedule periods or search periodic access sequences",
+        description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", type=Path, help="scenario TOML file")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--period", metavar="A..B", help="sweep the round-robin period from A to B")
+    what.add_argument("--sequences", action="store_true",
+                      help="search periodic access sequences (with --max-period)")
+    p.add_argument("--max-period", type=positive_int, metavar="K",
+                   help="longest access sequence (with --sequences)")
+    p.add_argument("--min-period", type=positive_int, metavar="K",
+                   help="shortest access sequence (default: the number of loops)")
+    p.add_argument("--no-prune", action="store_true",
+                   help="sequence search without the pruning rules (complete up to rotation)")
+    p.add_argument("--top", type=positive_int, default=10,
+                   help="rows of the sequence ranking to print (10)")
+    p.add_argument("--loops", help="comma-separated loop names to keep (default: all)")
+    p.add_argument("--keep-M", default=None, metavar="LOOPS",
+                   help="pin M to the scenario's value for the comma-separated loops, or 'all' "
+                   "(default: M of every Algorithm 1 and 2 loop follows the period)")
+    p.add_argument("--jobs", type=positive_int, default=1, metavar="K",
+                   help="run K points in parallel processes (1)")
+    p.add_argument("--bus", action="store_true",
+                   help="run every point as a real multi-process run (`ncs run`) instead of "
+                   "in-process")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="output directory (default: runs/sweep-<scenario name>)")
+    p.add_argument("--json", action="store_true", help="print a JSON object instead of tables")
+    p.add_argument("--ticks", type=positive_int, help="ticks per run (default: [run] ticks)")
+    p.add_argument("--seed", type=nonneg_int, help="seed of every run (default: [run] seed)")
+    p.add_argument("--settle", type=ratio_arg, default=DEFAULT_SETTLE,
+                   help=f"stable if V at the end <= SETTLE * V(x0) ({DEFAULT_SETTLE:g})")
+    p.add_argument("--transient", type=nonneg_int, metavar="TICKS",
+                   help="ticks of transient left out of max|x| (default: half the run)")
+    p.add_argument("--samples", type=positive_int, default=64,
+                   help="sampled states for certification when no exact formula applies (64)")
+    p.add_argument("--solver", choices=("sqp", "ipopt"), default="sqp", help="NLP solver (sqp)")
+    p.add_argument("--no-record", action="store_true", help="no MCAP (or CSV) per point")
+    p.add_argument("--no-plot", action="store_true", help="no summary PNG")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sweep)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from ncs.sweep.figure import plot_png
+    from ncs.sweep.report import period_table, report_json, sequence_table
+    from ncs.sweep.runner import RunOptions, run_points
+
+    scenario = load_scenario(args.scenario, args.loops)
+    loops = sc.parse_loop_list(args.loops)
+    keep_M = pinned(scenario, args.keep_M)
+    chosen = scenario.select(loops)
+    ticks = args.ticks or scenario.run.ticks
+    seed = scenario.run.seed if args.seed is None else args.seed
+    out_dir = args.out or Path("runs") / f"sweep-{Path(scenario.path).stem}"
+    total = None
+    if args.sequences:
+        if args.max_period is None:
+            raise ConfigError("--sequences needs --max-period K")
+        mode = "sequences"
+        once = [] if args.no_prune else once_loops(scenario, loops, keep_M)
+        seqs = access_sequences(len(chosen), args.max_period, min_len=args.min_period,
+                                once=once, primitive_only=not args.no_prune)
+        total = len(seqs)
+        if not seqs:
+            raise ConfigError(f"no access sequence of length <= {args.max_period} grants all "
+                              f"{len(chosen)} loops")
+        points = sequence_points(scenario, seqs, loops=loops, keep_M=keep_M, ticks=ticks,
+                                 seed=seed)
+    else:
+        if args.max_period is not None or args.min_period is not None or args.no_prune:
+            raise ConfigError("--max-period, --min-period and --no-prune go with --sequences")
+        mode = "period"
+        a, b = parse_period_range(args.period)
+        points = period_points(scenario, range(a, b + 1), loops=loops, keep_M=keep_M,
+                               ticks=ticks, seed=seed)
+    opts = RunOptions(out_dir=str(out_dir), bus=args.bus, solver=args.solver,
+                      transient=args.transient, settle=args.settle, samples=args.samples,
+                      record=not args.no_record)
+    bar = progress(len(points), f"sweep ({args.jobs} job{'s' * (args.jobs > 1)})",
+                   unit="point", disabled=args.no_progress)
+    started = time.perf_counter()
+    try:
+        outcome = run_points(points, opts, jobs=args.jobs,
+                             on_done=(lambda r: bar.update(1)) if bar else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - started
+    names = [lp.name for lp in chosen]
+    title = f"{Path(scenario.path).name}: {ticks} ticks, seed {seed}"
+    png = None
+    if outcome.results and not args.no_plot:
+        png = Path(out_dir) / "sweep.png"
+        try:
+            plot_png(png, outcome.results, mode=mode, title=title)
+        except KeyboardInterrupt:
+            png = None
+            outcome.interrupted = True
+    if args.json:
+        doc = report_json(outcome, mode=mode, scenario=scenario, ticks=ticks, seed=seed,
+                          settle=args.settle, sequences_total=total)
+        doc["png"] = str(png) if png else None
+        doc["wall_s"] = wall
+        print(json.dumps(doc, indent=2))
+    else:
+        print(f"{title}; {len(outcome.results)} of {len(points)} points in {wall:.1f} s "
+              f"({'bus' if args.bus else 'in-process'}, {args.jobs} job"
+              f"{'s' * (args.jobs > 1)}); files in {out_dir}")
+        if outcome.results:
+            print(period_table(outcome.results, args.settle) if mode == "period" else
+                  sequence_table(outcome.results, names, args.settle, top=args.top))
+        if png:
+            print(f"summary plot {png}")
+        for label, err in outcome.failed.items():
+            print(f"point {label} failed: {err}")
+    sys.stdout.flush()
+    if outcome.interrupted:
+        print(f"ncs sweep: interrupted: {len(outcome.results)} of {len(points)} points finished",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_FAILED if outcome.failed else EXIT_OK

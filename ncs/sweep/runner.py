@@ -1,0 +1,344 @@
+"""Running a sweep's points: in this process, or each as a real ``ncs run`` (``--bus``), one
+after the other or in a pool of worker processes; Ctrl-C keeps what finished.
+
+Every point is written as ``DIR/<label>.toml``, run exactly as ``ncs simulate`` of that file
+would run it (or, with ``--bus``, by ``ncs run`` as separate processes), recorded to
+``DIR/<label>.mcap`` and measured (:mod:`ncs.sweep.metrics`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import multiprocessing
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ncs.analysis.columns import StateColumns
+from ncs.analysis.counts import LoopCounts, loop_counts
+from ncs.analysis.run import read_run
+from ncs.recording.layout import simulation_writer
+from ncs.simulate import simulate
+from ncs.sweep.metrics import DEFAULT_SETTLE, LoopMetrics, certified, loop_metrics
+from ncs.sweep.points import Point
+from schemas import scenario as sc
+from schemas.errors import RunError
+
+log = logging.getLogger(__name__)
+
+PerLoop = tuple[StateColumns, LoopCounts]
+"""A loop's states and counts, what :func:`run_point` measures."""
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RunOptions:
+    out_dir: str
+    bus: bool = False
+    solver: str = "sqp"
+    transient: int | None = None
+    settle: float = DEFAULT_SETTLE
+    samples: int = 64
+    record: bool = True
+    bus_timeout_s: float | None = None  # --timeout of ncs run (its default when None)
+
+
+@dataclass
+class PointResult:
+    point: Point
+    loops: dict[str, LoopMetrics]
+    wall_s: float
+    files: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def total_cost(self) -> float:
+        return math.fsum(m.cost for m in self.loops.values())
+
+    @property
+    def stable(self) -> bool:
+        return all(m.stable for m in self.loops.values())
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "label": self.point.label, "period": self.point.period,
+            "sequence": list(self.point.sequence) if self.point.sequence else None,
+            "total_cost": self.total_cost, "stable": self.stable,
+            "loops": {k: m.to_json() for k, m in self.loops.items()},
+            "files": self.files, "wall_s": self.wall_s,
+        }
+
+
+def run_point(point: Point, opts: RunOptions) -> PointResult:
+    """Run one point (in this process, or with ``opts.bus`` by ``ncs run``) and measure it."""
+    start = time.perf_counter()
+    out = Path(opts.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    toml_path = out / f"{point.label}.toml"
+    toml_path.write_text(point.toml, encoding="utf-8")
+    scenario = sc.loads(point.toml, source=str(toml_path))
+    for w in scenario.warnings:
+        log.debug("%s", w)
+    files = {"scenario": str(toml_path)}
+    if opts.bus:
+        per_loop = _run_bus(scenario, toml_path, out, point.label, opts, files)
+    else:
+        per_loop = _run_inprocess(scenario, out, point.label, opts, files)
+    metrics = {}
+    seed = scenario.run.seed
+    for lp in scenario.loops:
+        states, counts = per_loop[lp.name]
+        metrics[lp.name] = loop_metrics(
+            states,
+            counts,
+            period=point.period,
+            certified=certified(lp, point.period, samples=opts.samples, seed=seed),
+            algorithm=lp.algorithm,
+            M=lp.M,
+            transient=opts.transient,
+            settle=opts.settle,
+        )
+    return PointResult(point=point, loops=metrics, wall_s=time.perf_counter() - start,
+                       files=files)
+
+
+# What a pool worker is doing, so that SIGTERM (the parent stopping the pool after Ctrl-C) can
+# stop it at once: the `ncs run` of a --bus point, the partial file of the point.
+_worker_child: subprocess.Popen | None = None
+_worker_partial: Path | None = None
+
+
+def _track(*, partial: Path | None = None, child: subprocess.Popen | None = None) -> None:
+    global _worker_partial, _worker_child
+    _worker_partial, _worker_child = partial, child
+
+
+def _partial(path: Path) -> Path:
+    return path.with_name(path.name + ".part")
+
+
+def _run_inprocess(
+    scenario: sc.Scenario, out: Path, label: str, opts: RunOptions, files: dict[str, str]
+) -> dict[str, PerLoop]:
+    T = scenario.run.ticks
+    writer = emit = None
+    final = out / f"{label}.mcap"
+    part = _partial(final)
+    if opts.record:
+        _track(partial=part)
+        writer, emit = simulation_writer(part, scenario, ticks=T, run_id=run_id(label))
+    try:
+        res = simulate(scenario, ticks=T, emit=emit, solver=opts.solver, run_id=run_id(label))
+    except BaseException:
+        if writer is not None:
+            writer.close()
+            part.unlink(missing_ok=True)
+        raise
+    if writer is not None:
+        writer.close()
+        os.replace(part, final)
+        _track()
+        files["mcap"] = str(final)
+    return {name: (r.state_columns(), r.counts) for name, r in res.loops.items()}
+
+
+def run_id(label: str) -> str:
+    """The run id of a point's recording (its topics are ``ncs/<run id>/...``)."""
+    return f"sweep-{label}"
+
+
+def bus_command(toml_path: Path, mcap: Path, label: str,
+                timeout_s: float | None = None) -> list[str]:
+    """The ``ncs run`` command line of a ``--bus`` point."""
+    cmd = [sys.executable, "-m", "ncs.cli", "run", str(toml_path), "--out", str(mcap),
+           "--run-id", run_id(label), "--no-progress"]
+    if timeout_s is not None:
+        cmd += ["--timeout", str(timeout_s)]
+    return cmd
+
+
+def _run_bus(scenario: sc.Scenario, toml_path: Path, out: Path, label: str, opts: RunOptions,
+             files: dict[str, str]) -> dict[str, PerLoop]:
+    final = out / f"{label}.mcap"
+    part = _partial(final)
+    part.unlink(missing_ok=True)
+    cmd = bus_command(toml_path, part, label, opts.bus_timeout_s)
+    log.info("bus point %s: %s", label, " ".join(cmd))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            stdin=subprocess.DEVNULL)
+    _track(partial=part, child=proc)
+    try:
+        stdout, stderr = proc.communicate()
+    except BaseException:  # Ctrl-C (--jobs 1): let ncs run stop its processes
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        part.unlink(missing_ok=True)
+        raise
+    finally:
+        _track()
+    if proc.returncode != 0:
+        part.unlink(missing_ok=True)
+        tail = (stderr or stdout or "").strip().splitlines()[-5:]
+        raise RunError(f"ncs run for {label} exited with {proc.returncode}: "
+                       + " | ".join(tail))
+    os.replace(part, final)
+    files["mcap"] = str(final)
+    return read_recording(final, scenario)
+
+
+def read_recording(path: str | Path, scenario: sc.Scenario) -> dict[str, PerLoop]:
+    """Per loop ``(states, counts)`` of a run's MCAP, through the one reader.
+
+    A recording that is truncated, or misses a plant state or a reply (one per grant of the
+    slot table), raises RunError: counts from an incomplete recording would be wrong without
+    anyone noticing.
+    """
+    run = read_run(path, kinds={"state", "reply"})
+    if run.truncated:
+        raise RunError(f"{path}: recording is truncated ({'; '.join(run.warnings)})")
+    T = scenario.run.ticks
+    out = {}
+    for lp in scenario.loops:
+        data = run.loops.get(lp.name)
+        st = data.states if data is not None else None
+        rp = data.replies if data is not None else None
+        n_st = len(st) if st is not None else 0
+        n_rp = len(rp) if rp is not None else 0
+        grants = [t for t in range(T) if lp.index in scenario.channel.granted(t)]
+        if st is None or rp is None or n_st != T or n_rp != len(grants):
+            lost_st = sorted(set(range(T)) - set(st.t.tolist() if st is not None else ()))
+            lost_rep = sorted(set(grants) - set(rp.t.tolist() if rp is not None else ()))
+            raise RunError(
+                f"{path}: the recording misses messages of loop {lp.name!r}: {n_st} of {T} "
+                f"plant states (lost t = {lost_st[:10]}), {n_rp} of {len(grants)} "
+                f"controller replies, one per grant (lost t = {lost_rep[:10]})"
+            )
+        out[lp.name] = (st, loop_counts(st, rp))
+    return out
+
+
+def _ignore(signum, frame) -> None:  # pragma: no cover - runs in pool workers
+    pass
+
+
+def _stop_worker(signum, frame) -> None:  # pragma: no cover - runs in pool workers
+    """Stop this worker now: no unwinding (a lock held by the interrupted code would hang it)."""
+    child = _worker_child
+    if child is not None and child.poll() is None:
+        child.send_signal(signal.SIGINT)  # ncs run stops its processes and finalises the MCAP
+        try:
+            child.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            child.kill()
+    if _worker_partial is not None:
+        with contextlib.suppress(OSError):
+            _worker_partial.unlink()
+    os._exit(128 + signum)
+
+
+def _worker_init() -> None:  # pragma: no cover - runs in pool workers
+    # Ctrl-C is the parent's to handle. A caught (not ignored) signal is reset to the default
+    # on exec, so an `ncs run` started from here still stops on Ctrl-C itself.
+    signal.signal(signal.SIGINT, _ignore)
+    signal.signal(signal.SIGTERM, _stop_worker)
+
+
+def _pool_context():
+    """Forkserver with the heavy imports preloaded: fast workers, no CasADi state forked."""
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload(["ncs.sweep.runner", "ncs.simulate", "controller_node.fsclf"])
+    return ctx
+
+
+@dataclass
+class Outcome:
+    results: list[PointResult]  # finished points, in the order of the points given
+    interrupted: bool = False
+    failed: dict[str, str] = field(default_factory=dict)  # label -> error
+
+
+def _pool_call(task: tuple[Point, RunOptions]) -> tuple[str, PointResult | None, str | None]:
+    """One point in a pool worker: ``(label, result, None)`` or ``(label, None, error)``."""
+    point, opts = task
+    try:
+        return point.label, run_point(point, opts), None
+    except Exception as exc:  # reported by the parent; the other points go on
+        return point.label, None, f"{type(exc).__name__}: {exc}"
+
+
+def run_points(
+    points: Sequence[Point],
+    opts: RunOptions,
+    *,
+    jobs: int = 1,
+    on_done: Callable[[PointResult | None], None] | None = None,
+) -> Outcome:
+    """Run ``points`` (in ``jobs`` worker processes when > 1); Ctrl-C keeps what finished.
+
+    ``on_done`` is called after each point (None for a failed one). A KeyboardInterrupt
+    raised while running (also from ``on_done``) drops what has not finished, stops the
+    workers (``Pool.terminate``: each stops its point at once, a ``--bus`` point's ``ncs run``
+    included) and returns the finished points with ``interrupted`` set.
+    """
+    done: dict[str, PointResult] = {}
+    failed: dict[str, str] = {}
+    interrupted = False
+    order = {p.label: i for i, p in enumerate(points)}
+
+    def finish(label: str, res: PointResult | None, err: str | None) -> None:
+        if res is None:
+            log.error("point %s failed: %s", label, err)
+            failed[label] = err or "failed"
+        else:
+            done[label] = res
+            log.info("point %s finished (%d of %d) in %.2f s", label,
+                     len(done) + len(failed), len(points), res.wall_s)
+        if on_done:
+            on_done(res)
+
+    if jobs <= 1:
+        try:
+            for p in points:
+                try:
+                    res = run_point(p, opts)
+                except Exception as exc:
+                    finish(p.label, None, f"{type(exc).__name__}: {exc}")
+                    continue
+                finish(p.label, res, None)
+        except KeyboardInterrupt:
+            interrupted = True
+    else:
+        pool = _pool_context().Pool(processes=jobs, initializer=_worker_init)
+        try:
+            # longest first (a point's run time grows with its period: M OCPs per loop),
+            # so that no long point is left alone at the end
+            tasks = [(p, opts) for p in sorted(points, key=lambda p: -p.period)]
+            for label, res, err in pool.imap_unordered(_pool_call, tasks):
+                finish(label, res, err)
+            pool.close()
+        except KeyboardInterrupt:
+            interrupted = True
+            pool.terminate()
+        except BaseException:
+            pool.terminate()
+            raise
+        finally:
+            pool.join()
+        if interrupted:
+            _remove_partials(opts.out_dir)
+    results = sorted(done.values(), key=lambda r: order[r.point.label])
+    return Outcome(results=results, interrupted=interrupted, failed=failed)
+
+
+def _remove_partials(out_dir: str) -> None:
+    for f in Path(out_dir).glob("*.part"):
+        f.unlink(missing_ok=True)

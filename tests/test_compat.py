@@ -1,0 +1,35 @@
+"""Recordings made by earlier versions still read: inspect, export and view of a file that
+the code of commit 83c7658 recorded (tests/data/README.md)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from busutil import export_csv, simulate_csv
+
+from ncs import cli
+
+DATA = Path(__file__).resolve().parent / "data"
+ROOT = Path(__file__).resolve().parents[1]
+OLD_RR = DATA / "round-robin-12-v0.mcap"
+
+
+def test_old_recording_exports_what_simulate_computes_today() -> None:
+    assert export_csv(OLD_RR) == simulate_csv(ROOT / "scenarios" / "round-robin.toml", 12)
+
+
+def test_old_recording_inspects(capsys) -> None:
+    assert cli.main(["inspect", str(OLD_RR), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["run_id"] == "r20261216000000-0ld000"
+    assert report["ticks"] == 12 and report["stop_reason"] == "completed"
+    assert list(report["loops"]) == ["loop-a", "loop-b", "loop-c"]
+    assert [lp["grants"] for lp in report["loops"].values()] == [4, 4, 4]
+    assert not report["file"]["truncated"]
+
+
+def test_old_recording_views(tmp_path) -> None:
+    out = tmp_path / "old.rrd"
+    assert cli.main(["view", str(OLD_RR), "--save", str(out)]) == 0
+    assert out.stat().st_size > 1000
