@@ -37,8 +37,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-period", type=int, default=6, help="longest access sequence (6)")
     p.add_argument("--ticks", type=int, default=None, help="ticks per point ([run] ticks)")
     p.add_argument("--jobs", type=int, nargs="+", default=[1, 2], help="worker counts (1 2)")
-    p.add_argument("--repeats", type=int, default=1,
-                   help="interleaved repetitions of every --jobs value; medians reported (1)")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="interleaved repetitions of every --jobs value; medians reported (1)",
+    )
     p.add_argument("--no-record", action="store_true", help="no MCAP per point")
 
 
@@ -66,8 +70,9 @@ def run(args: argparse.Namespace | None = None) -> dict:
     record = not getattr(args, "no_record", False)
     repeats = max(1, getattr(args, "repeats", None) or 1)
     scenario = sc.load(scenario_path)
-    seqs = sequences.access_sequences(len(scenario.loops), max_period,
-                                  once=sequences.once_loops(scenario, None))
+    seqs = sequences.access_sequences(
+        len(scenario.loops), max_period, once=sequences.once_loops(scenario, None)
+    )
     points = sweep_points.sequence_points(scenario, seqs, ticks=ticks)
     walls: dict[int, list[float]] = {j: [] for j in jobs_list}
     same: dict[int, bool] = dict.fromkeys(jobs_list, True)
@@ -76,11 +81,13 @@ def run(args: argparse.Namespace | None = None) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
         for rep in range(repeats):  # interleaved, so that a busy moment hits every value
             for jobs in jobs_list:
-                opts = runner.RunOptions(out_dir=os.path.join(tmp, f"r{rep}-jobs{jobs}"),
-                                        record=record)
+                opts = runner.RunOptions(
+                    out_dir=os.path.join(tmp, f"r{rep}-jobs{jobs}"), record=record
+                )
                 wall, results = _time_sweep(points, opts, jobs)
-                numbers = [(r.point.label, {k: m.to_json() for k, m in r.loops.items()})
-                           for r in results]
+                numbers = [
+                    (r.point.label, {k: m.to_json() for k, m in r.loops.items()}) for r in results
+                ]
                 if reference is None:
                     reference = numbers
                 same[jobs] &= numbers == reference
@@ -90,7 +97,8 @@ def run(args: argparse.Namespace | None = None) -> dict:
     for jobs in jobs_list:
         wall = statistics.median(walls[jobs])
         rows[str(jobs)] = {
-            "jobs": jobs, "wall_s": round(wall, 3),
+            "jobs": jobs,
+            "wall_s": round(wall, 3),
             "wall_s_all": [round(w, 3) for w in walls[jobs]],
             "points_per_minute": round(60.0 * len(points) / wall, 1),
             "same_numbers_as_first": same[jobs],
@@ -99,11 +107,16 @@ def run(args: argparse.Namespace | None = None) -> dict:
     for row in rows.values():
         row["speedup"] = round(base / row["wall_s"], 2)
     out = {
-        "scenario": str(scenario_path.relative_to(ROOT) if scenario_path.is_relative_to(ROOT)
-                        else scenario_path),
+        "scenario": str(
+            scenario_path.relative_to(ROOT) if scenario_path.is_relative_to(ROOT) else scenario_path
+        ),
         "mode": f"sequences up to length {max_period} (pruned)",
-        "points": len(points), "ticks": ticks or scenario.run.ticks, "record": record,
-        "cpus": os.cpu_count(), "repeats": repeats, "runs": rows,
+        "points": len(points),
+        "ticks": ticks or scenario.run.ticks,
+        "record": record,
+        "cpus": os.cpu_count(),
+        "repeats": repeats,
+        "runs": rows,
         "target_speedup": TARGET_SPEEDUP,
         "load_average_1min": [round(load_before[0], 2), round(load_after[0], 2)],
     }
@@ -114,17 +127,23 @@ def run(args: argparse.Namespace | None = None) -> dict:
 
 
 def report(result: dict) -> str:
-    lines = [f"ncs sweep throughput: {result['scenario']}, {result['mode']}: "
-             f"{result['points']} points of {result['ticks']} ticks, {result['cpus']} cpus, "
-             f"median of {result['repeats']}, load average {result['load_average_1min']}",
-             f"{'jobs':>4} {'wall s':>8} {'points/min':>10} {'speed-up':>8} {'same numbers':>12}"]
+    lines = [
+        f"ncs sweep throughput: {result['scenario']}, {result['mode']}: "
+        f"{result['points']} points of {result['ticks']} ticks, {result['cpus']} cpus, "
+        f"median of {result['repeats']}, load average {result['load_average_1min']}",
+        f"{'jobs':>4} {'wall s':>8} {'points/min':>10} {'speed-up':>8} {'same numbers':>12}",
+    ]
     for row in result["runs"].values():
         same = "yes" if row["same_numbers_as_first"] else "NO"
-        lines.append(f"{row['jobs']:>4} {row['wall_s']:>8.2f} {row['points_per_minute']:>10.1f} "
-                     f"{row['speedup']:>8.2f} {same:>12}")
+        lines.append(
+            f"{row['jobs']:>4} {row['wall_s']:>8.2f} {row['points_per_minute']:>10.1f} "
+            f"{row['speedup']:>8.2f} {same:>12}"
+        )
     if "speedup_2_over_1" in result:
-        lines.append(f"speed-up --jobs 2 / --jobs 1: {result['speedup_2_over_1']:.2f} (target >= "
-                     f"{result['target_speedup']}: {'met' if result['target_met'] else 'NOT met'})")
+        lines.append(
+            f"speed-up --jobs 2 / --jobs 1: {result['speedup_2_over_1']:.2f} (target >= "
+            f"{result['target_speedup']}: {'met' if result['target_met'] else 'NOT met'})"
+        )
     return "\n".join(lines)
 
 

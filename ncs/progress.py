@@ -11,8 +11,9 @@ import sys
 from typing import Any
 
 
-def progress(total: int, desc: str, *, unit: str = "tick", disabled: bool = False,
-             min_total: int = 0) -> Any | None:
+def progress(
+    total: int, desc: str, *, unit: str = "tick", disabled: bool = False, min_total: int = 0
+) -> Any | None:
     """A progress bar on stderr, or None (see the module docstring)."""
     if disabled or total < min_total or not sys.stderr.isatty():
         return None

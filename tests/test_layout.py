@@ -101,8 +101,11 @@ def test_long_modules_say_why(path: Path) -> None:
         assert "This module is long because" in doc, f"{lines} lines and no reason given"
 
 
-@pytest.mark.parametrize("pkg", [p.parent for p in _modules() if p.name == "__init__.py"],
-                         ids=lambda p: str(p.relative_to(ROOT)))
+@pytest.mark.parametrize(
+    "pkg",
+    [p.parent for p in _modules() if p.name == "__init__.py"],
+    ids=lambda p: str(p.relative_to(ROOT)),
+)
 def test_every_package_says_what_it_holds(pkg: Path) -> None:
     doc = ast.get_docstring(ast.parse((pkg / "__init__.py").read_text())) or ""
     assert len(doc.split()) >= 10, f"{pkg.name}/__init__.py does not say what it holds"

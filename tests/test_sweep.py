@@ -84,9 +84,16 @@ def test_json_shape(single_sweep):
     point = doc["points"][0]
     assert set(point) >= {"period", "loops", "total_cost", "stable", "files"}
     m = point["loops"]["reference"]
-    for key, kind in (("certified", bool), ("infeasible_solves", int), ("stable", bool),
-                      ("cost", float), ("solves", int), ("feasible_solves", int),
-                      ("underruns", int), ("max_abs_x", float)):
+    for key, kind in (
+        ("certified", bool),
+        ("infeasible_solves", int),
+        ("stable", bool),
+        ("cost", float),
+        ("solves", int),
+        ("feasible_solves", int),
+        ("underruns", int),
+        ("max_abs_x", float),
+    ):
         assert isinstance(m[key], kind), key
     assert Path(doc["png"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     for p in doc["points"]:
@@ -110,26 +117,40 @@ def test_point_equals_separate_ncs_simulate(single_sweep, tmp_path, period):
     assert T == doc["ticks"] == 60
     v = [float(r["V"]) for r in rows]
     status = [r["status"] for r in rows]
-    late = [abs(float(r[f"x{i}"])) for r in rows[T // 2:] for i in range(3)]
+    late = [abs(float(r[f"x{i}"])) for r in rows[T // 2 :] for i in range(3)]
     assert m["cost"] == math.fsum(v)
     assert m["max_abs_x"] == max(late)
     assert m["v0"] == v[0]
     assert m["v_end"] == max(v[t] for t in metrics.end_window(T, period))
     assert m["underruns"] == status.count("underrun")
     assert m["solves"] == sum(s not in ("buffer", "underrun") for s in status)
-    assert m["infeasible_solves"] == sum(s not in ("buffer", "underrun", "optimal")
-                                         for s in status)
+    assert m["infeasible_solves"] == sum(s not in ("buffer", "underrun", "optimal") for s in status)
     # and the recording of the point holds the same run
     scen = sc.load(point["files"]["scenario"])
     states, counts = runner.read_recording(point["files"]["mcap"], scen)["reference"]
     assert (counts.solves, counts.infeasible, counts.underruns) == (
-        m["solves"], m["infeasible_solves"], m["underruns"])
+        m["solves"],
+        m["infeasible_solves"],
+        m["underruns"],
+    )
     assert states.v.tolist() == v
 
 
 def test_text_table_states_the_criterion(tmp_path):
-    rc, text = run_cli(["sweep", str(SINGLE), "--period", "2..3", "--ticks", "36",
-                        "--out", str(tmp_path), "--no-plot", "--no-record"])
+    rc, text = run_cli(
+        [
+            "sweep",
+            str(SINGLE),
+            "--period",
+            "2..3",
+            "--ticks",
+            "36",
+            "--out",
+            str(tmp_path),
+            "--no-plot",
+            "--no-record",
+        ]
+    )
     assert rc == 0
     assert "criterion: stable = max V" in text
     lines = [ln.split() for ln in text.splitlines() if ln.strip()[:1].isdigit()]
@@ -138,8 +159,21 @@ def test_text_table_states_the_criterion(tmp_path):
 
 def test_keep_M_pins_the_block_length(tmp_path):
     """With M pinned to 3, a loop granted every 4 or 5 ticks runs out of buffer (spec §5)."""
-    rc, text = run_cli(["sweep", str(SINGLE), "--period", "3..5", "--keep-M", "all",
-                        "--out", str(tmp_path), "--json", "--no-plot", "--no-record"])
+    rc, text = run_cli(
+        [
+            "sweep",
+            str(SINGLE),
+            "--period",
+            "3..5",
+            "--keep-M",
+            "all",
+            "--out",
+            str(tmp_path),
+            "--json",
+            "--no-plot",
+            "--no-record",
+        ]
+    )
     assert rc == 0
     loops = [p["loops"]["reference"] for p in json.loads(text)["points"]]
     assert [m["M"] for m in loops] == [3, 3, 3]
@@ -167,7 +201,7 @@ def test_period_points_remake_schedule_and_M():
 def test_dump_toml_round_trips(path):
     data = tomllib.loads(path.read_text())
     assert tomllib.loads(tomlwrite.dump_toml(data)) == data
-    odd = {"run": {"ticks": 3}, "t": {"a b": [math.inf, -math.inf, 1e-300, "q\"\\ü"]}}
+    odd = {"run": {"ticks": 3}, "t": {"a b": [math.inf, -math.inf, 1e-300, 'q"\\ü']}}
     assert tomllib.loads(tomlwrite.dump_toml(odd)) == odd
 
 
@@ -218,8 +252,10 @@ def test_sequence_counts_and_prune_rule():
     # necklaces of 3 colours using all of them: 2, 9, 30 for lengths 3, 4, 5 (OEIS A056283
     # counts 2, 9, 30, 91, ... for all necklaces; none of length <= 5 over 3 used colours
     # is periodic)
-    assert [sum(len(s) == k for s in sequences.access_sequences(3, 5, primitive_only=False))
-            for k in (3, 4, 5)] == [2, 9, 30]
+    assert [
+        sum(len(s) == k for s in sequences.access_sequences(3, 5, primitive_only=False))
+        for k in (3, 4, 5)
+    ] == [2, 9, 30]
     # with loop 1 fixed to once per period: 2^(k-1) - 2 per length
     pruned = sequences.access_sequences(3, 8, once={1})
     assert [sum(len(s) == k for s in pruned) for k in range(3, 9)] == [2, 6, 14, 30, 62, 126]
@@ -233,10 +269,28 @@ def test_sequence_counts_and_prune_rule():
 
 def test_sequence_ranking_reproducible_with_seed(tmp_path):
     def search(seed: int, jobs: int) -> dict:
-        rc, text = run_cli(["sweep", str(THREE), "--sequences", "--max-period", "4",
-                            "--ticks", "24", "--samples", "16", "--seed", str(seed),
-                            "--jobs", str(jobs), "--out", str(tmp_path / f"{seed}-{jobs}"),
-                            "--json", "--no-record", "--no-plot"])
+        rc, text = run_cli(
+            [
+                "sweep",
+                str(THREE),
+                "--sequences",
+                "--max-period",
+                "4",
+                "--ticks",
+                "24",
+                "--samples",
+                "16",
+                "--seed",
+                str(seed),
+                "--jobs",
+                str(jobs),
+                "--out",
+                str(tmp_path / f"{seed}-{jobs}"),
+                "--json",
+                "--no-record",
+                "--no-plot",
+            ]
+        )
         assert rc == 0
         return json.loads(text)
 
@@ -249,8 +303,9 @@ def test_sequence_ranking_reproducible_with_seed(tmp_path):
     by_label = {p["label"]: p["total_cost"] for p in a["points"]}
     assert [by_label[lb] for lb in a["ranking"]] == sorted(costs)
     assert [b_["period"] for b_ in a["best_per_length"]] == [3, 4]
-    assert a["best_per_length"][0]["total_cost"] == min(c for p, c in zip(
-        a["points"], costs, strict=True) if p["period"] == 3)
+    assert a["best_per_length"][0]["total_cost"] == min(
+        c for p, c in zip(a["points"], costs, strict=True) if p["period"] == 3
+    )
     # the seed reaches the plants: the pendulum's noise changes its cost
     pend = [p["loops"]["pendulum"]["cost"] for p in a["points"]]
     assert pend != [p["loops"]["pendulum"]["cost"] for p in c["points"]]
@@ -278,9 +333,28 @@ def test_interrupt_keeps_finished_points(tmp_path):
 def test_ctrl_c_with_two_jobs_prints_partial_table_and_exits_130(tmp_path):
     out = tmp_path / "sweep"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ncs.cli", "-v", "sweep", str(SINGLE), "--period", "3..40",
-         "--ticks", "120", "--jobs", "2", "--out", str(out), "--no-plot"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+        [
+            sys.executable,
+            "-m",
+            "ncs.cli",
+            "-v",
+            "sweep",
+            str(SINGLE),
+            "--period",
+            "3..40",
+            "--ticks",
+            "120",
+            "--jobs",
+            "2",
+            "--out",
+            str(out),
+            "--no-plot",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     log_lines = []
     try:
         for line in proc.stderr:  # wait for the parent to have a finished point, then Ctrl-C

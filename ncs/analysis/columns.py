@@ -166,7 +166,6 @@ class RunData:
         return mode
 
 
-
 @contextmanager
 def _no_gc() -> Iterator[None]:
     """Pause the cyclic GC while bulk decoding creates (and drops) 10^5 small objects.

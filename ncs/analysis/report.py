@@ -255,4 +255,3 @@ def inspect_recording(
 ) -> dict[str, Any]:
     """Read ``path`` and return its JSON report (the work behind ``ncs inspect``)."""
     return summarize(read_run(path), window=window)
-

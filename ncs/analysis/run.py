@@ -225,4 +225,3 @@ def read_run(
 def _common_prefix(topics: dict[str, TopicData]) -> str | None:
     parts = {"/".join(t.split("/")[:2]) for t in topics if t.startswith(keys.ROOT + "/")}
     return parts.pop() if len(parts) == 1 else None
-

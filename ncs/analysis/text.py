@@ -125,4 +125,3 @@ def format_text(report: dict[str, Any]) -> str:
                 f"{_pct(lp['lateness_ms'], 'ms')}"
             )
     return "\n".join(lines)
-

@@ -56,5 +56,3 @@ def cmd_certify(args: argparse.Namespace) -> int:
             ev = f"feasible of {cert.samples}: {ev}"
         print(f"{lp.name:<18} {cert.method:<8} {sm:>10}  {nb:>8}  {ev}")
     return EXIT_OK
-
-

@@ -102,5 +102,3 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         print(f"ncs run: {rep.message}", file=sys.stderr)
     return rep.returncode
-
-

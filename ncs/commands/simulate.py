@@ -93,5 +93,3 @@ def summary_text(res: SimResult) -> str:
             f"{r.states[-1].v:>10.3g}"
         )
     return "\n".join(lines)
-
-

@@ -49,41 +49,86 @@ prints their table and exits 130."""
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "sweep", help="sweep schedule periods or search periodic access sequences",
-        description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+        "sweep",
+        help="sweep schedule periods or search periodic access sequences",
+        description=HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("scenario", type=Path, help="scenario TOML file")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--period", metavar="A..B", help="sweep the round-robin period from A to B")
-    what.add_argument("--sequences", action="store_true",
-                      help="search periodic access sequences (with --max-period)")
-    p.add_argument("--max-period", type=positive_int, metavar="K",
-                   help="longest access sequence (with --sequences)")
-    p.add_argument("--min-period", type=positive_int, metavar="K",
-                   help="shortest access sequence (default: the number of loops)")
-    p.add_argument("--no-prune", action="store_true",
-                   help="sequence search without the pruning rules (complete up to rotation)")
-    p.add_argument("--top", type=positive_int, default=10,
-                   help="rows of the sequence ranking to print (10)")
+    what.add_argument(
+        "--sequences",
+        action="store_true",
+        help="search periodic access sequences (with --max-period)",
+    )
+    p.add_argument(
+        "--max-period",
+        type=positive_int,
+        metavar="K",
+        help="longest access sequence (with --sequences)",
+    )
+    p.add_argument(
+        "--min-period",
+        type=positive_int,
+        metavar="K",
+        help="shortest access sequence (default: the number of loops)",
+    )
+    p.add_argument(
+        "--no-prune",
+        action="store_true",
+        help="sequence search without the pruning rules (complete up to rotation)",
+    )
+    p.add_argument(
+        "--top", type=positive_int, default=10, help="rows of the sequence ranking to print (10)"
+    )
     p.add_argument("--loops", help="comma-separated loop names to keep (default: all)")
-    p.add_argument("--keep-M", default=None, metavar="LOOPS",
-                   help="pin M to the scenario's value for the comma-separated loops, or 'all' "
-                   "(default: M of every Algorithm 1 and 2 loop follows the period)")
-    p.add_argument("--jobs", type=positive_int, default=1, metavar="K",
-                   help="run K points in parallel processes (1)")
-    p.add_argument("--bus", action="store_true",
-                   help="run every point as a real multi-process run (`ncs run`) instead of "
-                   "in-process")
-    p.add_argument("--out", type=Path, metavar="DIR",
-                   help="output directory (default: runs/sweep-<scenario name>)")
+    p.add_argument(
+        "--keep-M",
+        default=None,
+        metavar="LOOPS",
+        help="pin M to the scenario's value for the comma-separated loops, or 'all' "
+        "(default: M of every Algorithm 1 and 2 loop follows the period)",
+    )
+    p.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=1,
+        metavar="K",
+        help="run K points in parallel processes (1)",
+    )
+    p.add_argument(
+        "--bus",
+        action="store_true",
+        help="run every point as a real multi-process run (`ncs run`) instead of in-process",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        metavar="DIR",
+        help="output directory (default: runs/sweep-<scenario name>)",
+    )
     p.add_argument("--json", action="store_true", help="print a JSON object instead of tables")
     p.add_argument("--ticks", type=positive_int, help="ticks per run (default: [run] ticks)")
     p.add_argument("--seed", type=nonneg_int, help="seed of every run (default: [run] seed)")
-    p.add_argument("--settle", type=ratio_arg, default=DEFAULT_SETTLE,
-                   help=f"stable if V at the end <= SETTLE * V(x0) ({DEFAULT_SETTLE:g})")
-    p.add_argument("--transient", type=nonneg_int, metavar="TICKS",
-                   help="ticks of transient left out of max|x| (default: half the run)")
-    p.add_argument("--samples", type=positive_int, default=64,
-                   help="sampled states for certification when no exact formula applies (64)")
+    p.add_argument(
+        "--settle",
+        type=ratio_arg,
+        default=DEFAULT_SETTLE,
+        help=f"stable if V at the end <= SETTLE * V(x0) ({DEFAULT_SETTLE:g})",
+    )
+    p.add_argument(
+        "--transient",
+        type=nonneg_int,
+        metavar="TICKS",
+        help="ticks of transient left out of max|x| (default: half the run)",
+    )
+    p.add_argument(
+        "--samples",
+        type=positive_int,
+        default=64,
+        help="sampled states for certification when no exact formula applies (64)",
+    )
     p.add_argument("--solver", choices=("sqp", "ipopt"), default="sqp", help="NLP solver (sqp)")
     p.add_argument("--no-record", action="store_true", help="no MCAP (or CSV) per point")
     p.add_argument("--no-plot", action="store_true", help="no summary PNG")
@@ -109,30 +154,47 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             raise ConfigError("--sequences needs --max-period K")
         mode = "sequences"
         once = [] if args.no_prune else once_loops(scenario, loops, keep_M)
-        seqs = access_sequences(len(chosen), args.max_period, min_len=args.min_period,
-                                once=once, primitive_only=not args.no_prune)
+        seqs = access_sequences(
+            len(chosen),
+            args.max_period,
+            min_len=args.min_period,
+            once=once,
+            primitive_only=not args.no_prune,
+        )
         total = len(seqs)
         if not seqs:
-            raise ConfigError(f"no access sequence of length <= {args.max_period} grants all "
-                              f"{len(chosen)} loops")
-        points = sequence_points(scenario, seqs, loops=loops, keep_M=keep_M, ticks=ticks,
-                                 seed=seed)
+            raise ConfigError(
+                f"no access sequence of length <= {args.max_period} grants all {len(chosen)} loops"
+            )
+        points = sequence_points(scenario, seqs, loops=loops, keep_M=keep_M, ticks=ticks, seed=seed)
     else:
         if args.max_period is not None or args.min_period is not None or args.no_prune:
             raise ConfigError("--max-period, --min-period and --no-prune go with --sequences")
         mode = "period"
         a, b = parse_period_range(args.period)
-        points = period_points(scenario, range(a, b + 1), loops=loops, keep_M=keep_M,
-                               ticks=ticks, seed=seed)
-    opts = RunOptions(out_dir=str(out_dir), bus=args.bus, solver=args.solver,
-                      transient=args.transient, settle=args.settle, samples=args.samples,
-                      record=not args.no_record)
-    bar = progress(len(points), f"sweep ({args.jobs} job{'s' * (args.jobs > 1)})",
-                   unit="point", disabled=args.no_progress)
+        points = period_points(
+            scenario, range(a, b + 1), loops=loops, keep_M=keep_M, ticks=ticks, seed=seed
+        )
+    opts = RunOptions(
+        out_dir=str(out_dir),
+        bus=args.bus,
+        solver=args.solver,
+        transient=args.transient,
+        settle=args.settle,
+        samples=args.samples,
+        record=not args.no_record,
+    )
+    bar = progress(
+        len(points),
+        f"sweep ({args.jobs} job{'s' * (args.jobs > 1)})",
+        unit="point",
+        disabled=args.no_progress,
+    )
     started = time.perf_counter()
     try:
-        outcome = run_points(points, opts, jobs=args.jobs,
-                             on_done=(lambda r: bar.update(1)) if bar else None)
+        outcome = run_points(
+            points, opts, jobs=args.jobs, on_done=(lambda r: bar.update(1)) if bar else None
+        )
     finally:
         if bar is not None:
             bar.close()
@@ -148,25 +210,39 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             png = None
             outcome.interrupted = True
     if args.json:
-        doc = report_json(outcome, mode=mode, scenario=scenario, ticks=ticks, seed=seed,
-                          settle=args.settle, sequences_total=total)
+        doc = report_json(
+            outcome,
+            mode=mode,
+            scenario=scenario,
+            ticks=ticks,
+            seed=seed,
+            settle=args.settle,
+            sequences_total=total,
+        )
         doc["png"] = str(png) if png else None
         doc["wall_s"] = wall
         print(json.dumps(doc, indent=2))
     else:
-        print(f"{title}; {len(outcome.results)} of {len(points)} points in {wall:.1f} s "
-              f"({'bus' if args.bus else 'in-process'}, {args.jobs} job"
-              f"{'s' * (args.jobs > 1)}); files in {out_dir}")
+        print(
+            f"{title}; {len(outcome.results)} of {len(points)} points in {wall:.1f} s "
+            f"({'bus' if args.bus else 'in-process'}, {args.jobs} job"
+            f"{'s' * (args.jobs > 1)}); files in {out_dir}"
+        )
         if outcome.results:
-            print(period_table(outcome.results, args.settle) if mode == "period" else
-                  sequence_table(outcome.results, names, args.settle, top=args.top))
+            print(
+                period_table(outcome.results, args.settle)
+                if mode == "period"
+                else sequence_table(outcome.results, names, args.settle, top=args.top)
+            )
         if png:
             print(f"summary plot {png}")
         for label, err in outcome.failed.items():
             print(f"point {label} failed: {err}")
     sys.stdout.flush()
     if outcome.interrupted:
-        print(f"ncs sweep: interrupted: {len(outcome.results)} of {len(points)} points finished",
-              file=sys.stderr)
+        print(
+            f"ncs sweep: interrupted: {len(outcome.results)} of {len(points)} points finished",
+            file=sys.stderr,
+        )
         return EXIT_INTERRUPTED
     return EXIT_FAILED if outcome.failed else EXIT_OK

@@ -82,5 +82,3 @@ def plan(
         sched += ["--tick-period", str(tick_period)]
     kids.append(Child("scheduler", _node_argv("scheduler", extra=sched, **common)))
     return kids
-
-

@@ -9,8 +9,7 @@ from ncs.sweep.report import best_per_length
 from ncs.sweep.runner import PointResult
 
 
-def plot_png(path: str | Path, results: Sequence[PointResult], *, mode: str,
-             title: str) -> None:
+def plot_png(path: str | Path, results: Sequence[PointResult], *, mode: str, title: str) -> None:
     """Summary figure: cost and late deviation against the period (Agg, no display)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure

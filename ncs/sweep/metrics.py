@@ -57,11 +57,19 @@ class LoopMetrics:
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "algorithm": self.algorithm, "M": self.M, "certified": self.certified,
-            "solves": self.solves, "feasible_solves": self.feasible_solves,
-            "infeasible_solves": self.infeasible_solves, "underruns": self.underruns,
-            "max_abs_x": self.max_abs_x, "cost": self.cost, "v0": self.v0,
-            "v_end": self.v_end, "v_end_ratio": self.v_end_ratio, "stable": self.stable,
+            "algorithm": self.algorithm,
+            "M": self.M,
+            "certified": self.certified,
+            "solves": self.solves,
+            "feasible_solves": self.feasible_solves,
+            "infeasible_solves": self.infeasible_solves,
+            "underruns": self.underruns,
+            "max_abs_x": self.max_abs_x,
+            "cost": self.cost,
+            "v0": self.v0,
+            "v_end": self.v_end,
+            "v_end_ratio": self.v_end_ratio,
+            "stable": self.stable,
         }
 
 

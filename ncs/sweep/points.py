@@ -76,8 +76,11 @@ def point_toml(
     run["ticks"] = ticks if ticks is not None else scenario.run.ticks
     if seed is not None:
         run["seed"] = seed
-    channel = {k: v for k, v in data.get("channel", {}).items()
-               if k in ("drop_probability", "delay_probability", "delay_ticks")}
+    channel = {
+        k: v
+        for k, v in data.get("channel", {}).items()
+        if k in ("drop_probability", "delay_probability", "delay_ticks")
+    }
     channel["schedule"] = "table"
     channel["capacity"] = capacity if capacity is not None else max(1, *map(len, slots))
     channel["slots"] = [list(s) for s in slots]
@@ -115,12 +118,24 @@ def period_points(
         if p < need:
             raise ConfigError(
                 f"period {p}: round-robin over {len(chosen)} loops with capacity {cap} needs at "
-                f"least {need} slots (start the range at {need})", source=scenario.path)
-        slots = [[chosen[i].name for i in s] for s in sc.round_robin_slots(
-            len(chosen), capacity=cap, period=p)]
-        text = point_toml(scenario, slots, block_length=p, loops=loops, keep_M=keep_M,
-                          capacity=cap, ticks=ticks, seed=seed,
-                          note=f"round-robin, period {p}")
+                f"least {need} slots (start the range at {need})",
+                source=scenario.path,
+            )
+        slots = [
+            [chosen[i].name for i in s]
+            for s in sc.round_robin_slots(len(chosen), capacity=cap, period=p)
+        ]
+        text = point_toml(
+            scenario,
+            slots,
+            block_length=p,
+            loops=loops,
+            keep_M=keep_M,
+            capacity=cap,
+            ticks=ticks,
+            seed=seed,
+            note=f"round-robin, period {p}",
+        )
         points.append(Point(label=f"p{p:02d}", period=p, sequence=None, toml=text))
     return points
 
@@ -143,9 +158,16 @@ def sequence_points(
     points = []
     for seq in sequences:
         names = tuple(chosen[i].name for i in seq)
-        text = point_toml(scenario, [[n] for n in names], block_length=len(seq), loops=loops,
-                          keep_M=keep_M, capacity=1, ticks=ticks, seed=seed,
-                          note="access sequence " + " ".join(names))
-        points.append(Point(label=sequence_label(seq), period=len(seq), sequence=names,
-                            toml=text))
+        text = point_toml(
+            scenario,
+            [[n] for n in names],
+            block_length=len(seq),
+            loops=loops,
+            keep_M=keep_M,
+            capacity=1,
+            ticks=ticks,
+            seed=seed,
+            note="access sequence " + " ".join(names),
+        )
+        points.append(Point(label=sequence_label(seq), period=len(seq), sequence=names, toml=text))
     return points

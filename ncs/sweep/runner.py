@@ -37,6 +37,7 @@ log = logging.getLogger(__name__)
 PerLoop = tuple[StateColumns, LoopCounts]
 """A loop's states and counts, what :func:`run_point` measures."""
 
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RunOptions:
     out_dir: str
@@ -66,11 +67,14 @@ class PointResult:
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "label": self.point.label, "period": self.point.period,
+            "label": self.point.label,
+            "period": self.point.period,
             "sequence": list(self.point.sequence) if self.point.sequence else None,
-            "total_cost": self.total_cost, "stable": self.stable,
+            "total_cost": self.total_cost,
+            "stable": self.stable,
             "loops": {k: m.to_json() for k, m in self.loops.items()},
-            "files": self.files, "wall_s": self.wall_s,
+            "files": self.files,
+            "wall_s": self.wall_s,
         }
 
 
@@ -103,8 +107,7 @@ def run_point(point: Point, opts: RunOptions) -> PointResult:
             transient=opts.transient,
             settle=opts.settle,
         )
-    return PointResult(point=point, loops=metrics, wall_s=time.perf_counter() - start,
-                       files=files)
+    return PointResult(point=point, loops=metrics, wall_s=time.perf_counter() - start, files=files)
 
 
 # What a pool worker is doing, so that SIGTERM (the parent stopping the pool after Ctrl-C) can
@@ -152,25 +155,43 @@ def run_id(label: str) -> str:
     return f"sweep-{label}"
 
 
-def bus_command(toml_path: Path, mcap: Path, label: str,
-                timeout_s: float | None = None) -> list[str]:
+def bus_command(
+    toml_path: Path, mcap: Path, label: str, timeout_s: float | None = None
+) -> list[str]:
     """The ``ncs run`` command line of a ``--bus`` point."""
-    cmd = [sys.executable, "-m", "ncs.cli", "run", str(toml_path), "--out", str(mcap),
-           "--run-id", run_id(label), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "ncs.cli",
+        "run",
+        str(toml_path),
+        "--out",
+        str(mcap),
+        "--run-id",
+        run_id(label),
+        "--no-progress",
+    ]
     if timeout_s is not None:
         cmd += ["--timeout", str(timeout_s)]
     return cmd
 
 
-def _run_bus(scenario: sc.Scenario, toml_path: Path, out: Path, label: str, opts: RunOptions,
-             files: dict[str, str]) -> dict[str, PerLoop]:
+def _run_bus(
+    scenario: sc.Scenario,
+    toml_path: Path,
+    out: Path,
+    label: str,
+    opts: RunOptions,
+    files: dict[str, str],
+) -> dict[str, PerLoop]:
     final = out / f"{label}.mcap"
     part = _partial(final)
     part.unlink(missing_ok=True)
     cmd = bus_command(toml_path, part, label, opts.bus_timeout_s)
     log.info("bus point %s: %s", label, " ".join(cmd))
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            stdin=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL
+    )
     _track(partial=part, child=proc)
     try:
         stdout, stderr = proc.communicate()
@@ -188,8 +209,7 @@ def _run_bus(scenario: sc.Scenario, toml_path: Path, out: Path, label: str, opts
     if proc.returncode != 0:
         part.unlink(missing_ok=True)
         tail = (stderr or stdout or "").strip().splitlines()[-5:]
-        raise RunError(f"ncs run for {label} exited with {proc.returncode}: "
-                       + " | ".join(tail))
+        raise RunError(f"ncs run for {label} exited with {proc.returncode}: " + " | ".join(tail))
     os.replace(part, final)
     files["mcap"] = str(final)
     return read_recording(final, scenario)
@@ -300,8 +320,13 @@ def run_points(
             failed[label] = err or "failed"
         else:
             done[label] = res
-            log.info("point %s finished (%d of %d) in %.2f s", label,
-                     len(done) + len(failed), len(points), res.wall_s)
+            log.info(
+                "point %s finished (%d of %d) in %.2f s",
+                label,
+                len(done) + len(failed),
+                len(points),
+                res.wall_s,
+            )
         if on_done:
             on_done(res)
 

@@ -92,7 +92,8 @@ def access_sequences(
     if est > MAX_NECKLACES:
         raise ConfigError(
             f"sequence search over {n_loops} loops up to length {max_len} would enumerate about "
-            f"{est:.3g} sequences (limit {MAX_NECKLACES}): lower --max-period")
+            f"{est:.3g} sequences (limit {MAX_NECKLACES}): lower --max-period"
+        )
     out = []
     everyone = set(range(n_loops))
     for k in range(lo, max_len + 1):
@@ -107,8 +108,9 @@ def access_sequences(
     return out
 
 
-def once_loops(scenario: sc.Scenario, loops: Sequence[str] | None,
-               keep_M: Iterable[str] = ()) -> list[int]:
+def once_loops(
+    scenario: sc.Scenario, loops: Sequence[str] | None, keep_M: Iterable[str] = ()
+) -> list[int]:
     """Indices (among the selected loops) that pruning rule 2 of :func:`access_sequences` fixes.
 
     Algorithm 1 loops, and Algorithm 2 loops whose plant is their nominal model without

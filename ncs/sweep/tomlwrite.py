@@ -43,8 +43,9 @@ def dump_toml(data: dict[str, Any]) -> str:
     out: list[str] = []
 
     def table(path: list[str], body: dict[str, Any], header: str | None) -> None:
-        scalars = [(k, v) for k, v in body.items()
-                   if not isinstance(v, dict) and not _is_table_array(v)]
+        scalars = [
+            (k, v) for k, v in body.items() if not isinstance(v, dict) and not _is_table_array(v)
+        ]
         if header is not None:
             if out:
                 out.append("")

@@ -223,4 +223,3 @@ class LiveLogger:
         if t in v_t and math.isfinite(bound):
             self.stream.set_time(TICK, sequence=t)
             self.stream.log(self._paths_for_loops().bound(name), rr.Scalars(bound))
-

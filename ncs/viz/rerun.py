@@ -235,4 +235,3 @@ def view_recording(
         "warnings": run.warnings,
         "truncated": run.truncated,
     }
-

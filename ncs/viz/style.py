@@ -190,4 +190,3 @@ def block_bound(
     pos = np.minimum(np.searchsorted(t, t_b), len(t) - 1)
     mask = (k >= 0) & (t[pos] == t_b)
     return mask, c * v[pos[mask]]
-
