@@ -1,11 +1,29 @@
-"""What every process of a run shares: session, counted publishers, inbox, status, signals.
+"""What every process of a run shares: session, counted publishing, the record log, the
+inbox, readiness, liveliness, signals and the end of a node.
 
-A node's work happens on its main thread: Zenoh callbacks only decode and
-queue (``Node.inbox``), so a node's logic runs in one thread, in arrival
-order, and an exception in it ends the node with a clear message instead of
-dying silently in a Zenoh thread. Every message a node publishes is counted
-per key; the final ``NodeStatus`` carries the counts so that the recorder can
-prove nothing was lost.
+A node's work happens on its main thread: Zenoh callbacks only decode, check and queue
+(``Node.inbox``), so a node's logic runs in one thread, in arrival order, and an exception
+in it ends the node with a clear message instead of dying silently in a Zenoh thread.
+
+**Recording.** Every message a node sends on the bus (:meth:`Node.publish`) and every
+message it only logs (:meth:`Node.log`: plant states, channel events, tick records) goes
+into its record log (:mod:`bus.records`), which goes to the recorder a few times a second,
+so that the recorder is never on the path of a control message. Every message is counted
+per key; the final ``NodeStatus`` carries the counts, and :meth:`Node.finish` keeps the
+session open until the recorder has acknowledged them (``RecordAck``), or until
+:data:`ACK_TIMEOUT_S` passes, and then the node fails saying so.
+
+**Bad input.** A sample that does not decode, or decodes to a message this run cannot
+have (:mod:`schemas.validate`), is a protocol error: counted, logged (the first ten, then
+every thousandth), kept raw in the record log on ``<key>/_invalid``, and never acted upon.
+
+**Signals and lost nodes.** SIGINT and SIGTERM make :meth:`Node.next` raise :class:`Stop`
+at once, whatever the node waits for; every other wait polls the stop flag at least every
+:data:`POLL_S`. After :meth:`Node.watch` a node also raises :class:`Lost` when the
+liveliness token of a node it needs vanishes (killed, crashed, network gone).
+
+This module is long because the parts of a node share one state: what it has sent and
+counted, what it waits for, and how it ends.
 """
 
 from __future__ import annotations
@@ -14,15 +32,19 @@ import contextlib
 import logging
 import os
 import queue
+import select
 import signal
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterable
 from typing import Any
 
 import zenoh
 
+from bus.batches import EntryFilter, batch_kind_of_expr
 from bus.net import NetConfig, open_session
+from bus.records import RecordLog
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import ProtocolError, RunError
@@ -33,16 +55,21 @@ from schemas.messages import (
     ChannelEventKind,
     NodeState,
     NodeStatus,
+    RecordAck,
     decode,
     encode,
 )
+from schemas.validate import RunContext, decode_for
 
 log = logging.getLogger(__name__)
 
-
-LINGER_TIMEOUT_S = 5.0  # a node waits this long at most for the recorder's final status
 IDLE_TIMEOUT_S = 120.0  # a plant or controller that hears nothing this long stops
 READY_PREFIX = "ready/"  # alive/ready/<node>: the node has seen every other node of the run
+POLL_S = 0.05  # the longest a wait goes without looking at the stop flag
+ACK_TIMEOUT_S = 10.0  # at the end: wait this long at most for the recorder's RecordAck
+# a needed node's token vanished: wait this long for the message that says it left in order
+# (a RunStop, which may take another route than the token's end), then it is lost
+LOST_GRACE_S = 0.5
 
 
 def run_nodes(scenario: sc.Scenario) -> set[str]:
@@ -53,6 +80,14 @@ def run_nodes(scenario: sc.Scenario) -> set[str]:
 
 class Stop(Exception):
     """Raised in a node's main loop when it was asked to stop (SIGINT/SIGTERM)."""
+
+
+class Lost(RunError):
+    """A node this one needs has vanished (its liveliness token is gone)."""
+
+    def __init__(self, who: str) -> None:
+        super().__init__(f"node {who} vanished (its process died or lost the network)")
+        self.who = who
 
 
 class Node:
@@ -73,28 +108,56 @@ class Node:
         self.published: Counter[str] = Counter()
         self.protocol_errors = 0
         self.session = None
+        self.context: RunContext | None = None  # set by the node's serve: validates input
+        self.recording = role != "recorder"  # the recorder writes its own messages itself
+        self.records: RecordLog | None = None
+        # where the records of a node that keeps no record log go: (key, bytes, publish ns)
+        self.sink: Any = None
         self._pubs: dict[str, Any] = {}
         self._keep: list[Any] = []
         self._stop = threading.Event()
         self.arrived_ns = 0  # arrival (monotonic ns) of the item next() returned last
-        self._recorder_seen = threading.Event()
-        self._recorder_done = threading.Event()
+        self._ack = threading.Event()
+        self._ack_msg: RecordAck | None = None
+        self._recorder_alive = True
         self._lock = threading.Lock()
-        self._parent = os.getppid() if exit_with_parent else None
+        self._parent = (
+            int(os.environ.get("NCS_PARENT_PID") or os.getppid()) if exit_with_parent else None
+        )
         self._batch: list[tuple[str, str, bytes]] | None = None  # (batch kind, key, bytes)
         self._batch_kind: dict[str, str | None] = {}  # key -> its batch kind (cache)
-        self._batch_filters: dict[str, list[tuple[Any, type | None]]] = {}
+        self._batch_filters: dict[str, EntryFilter] = {}
+        self._needed: set[str] = set()
+        self._lost: tuple[str, float] | None = None  # (node, when it counts as lost)
+        self.alive: set[str] = set()  # liveliness tokens seen (after watch), kept by next()
+        self._prefix = keys.liveliness(run_id, "x")[:-1]
 
     # -- life cycle
 
     def _watch_parent(self) -> None:
         """Stop like on SIGINT when the process that started us is gone (a killed launcher
-        must not leave its nodes running a million-tick run on their own)."""
-        while not self._stop.wait(0.5):
-            if os.getppid() != self._parent:
-                log.warning("%s: the launcher (pid %d) is gone, stopping", self.node, self._parent)
-                self._stop.set()
-                self.inbox.put(("__stop__", None))
+        must not leave its nodes running a million-tick run on their own). The launcher is
+        ``NCS_PARENT_PID`` (a node forked by its forkserver has the server as its parent),
+        else the parent process; a pidfd tells when it exits, whatever reuses its pid."""
+        pid = self._parent
+        try:
+            fd = os.pidfd_open(pid)
+        except (AttributeError, OSError):
+            fd = None
+        try:
+            while not self._stop.is_set():
+                if fd is not None:
+                    gone = bool(select.select([fd], [], [], 0.5)[0])
+                else:
+                    self._stop.wait(0.5)
+                    gone = os.getppid() != pid
+                if gone:
+                    log.warning("%s: the launcher (pid %d) is gone, stopping", self.node, pid)
+                    self._request_stop()
+                    return
+        finally:
+            if fd is not None:
+                os.close(fd)
 
     def __enter__(self) -> Node:
         self.session = open_session(self.net, config_file=self.config_file)
@@ -102,41 +165,25 @@ class Node:
             signal.signal(sig, self._on_signal)
         if self._parent is not None:
             threading.Thread(target=self._watch_parent, name="parent-watch", daemon=True).start()
-        if self.role != "recorder":
+        if self.recording:
+            self.records = RecordLog(self.run_id, self.node, self._put)
             self._keep.append(
-                self.session.declare_subscriber(
-                    keys.node_status(self.run_id, "recorder"), self._on_recorder_status
-                )
+                self.session.declare_subscriber(keys.ack(self.run_id, self.node), self._on_ack)
             )
         return self
 
-    def _on_recorder_status(self, sample: Any) -> None:
+    def _on_ack(self, sample: Any) -> None:
         try:
-            st = decode(NodeStatus, sample.payload.to_bytes())
+            ack = decode(RecordAck, sample.payload.to_bytes())
         except ProtocolError:
             return
-        if st.state == NodeState.READY:
-            self._recorder_seen.set()
-        elif st.state in (NodeState.DONE, NodeState.FAILED):
-            self._recorder_done.set()
-
-    def _linger(self) -> None:
-        """Keep the session open until the recorder has everything (or a timeout).
-
-        Closing a session drops what is still queued for a slow subscriber: seen as a few
-        Apply messages missing in the recorder's count check under load. So a node that saw
-        a recorder waits for the recorder's final status before it closes.
-        """
-        if self._recorder_seen.is_set() and not self._recorder_done.wait(LINGER_TIMEOUT_S):
-            log.warning(
-                "%s: the recorder did not confirm the end of the run within %.0f s",
-                self.node,
-                LINGER_TIMEOUT_S,
-            )
+        if ack.node == self.node:
+            self._ack_msg = ack
+            self._ack.set()
 
     def __exit__(self, *exc: object) -> None:
-        if self.session is not None and self.role != "recorder":
-            self._linger()
+        if self.records is not None:
+            self.records.close()
         for obj in reversed(self._keep):
             try:
                 obj.undeclare()
@@ -148,19 +195,32 @@ class Node:
             self.session.close()
             self.session = None
 
-    def _on_signal(self, signum: int, _frame: object) -> None:
-        log.info("%s: signal %d, stopping", self.node, signum)
+    def _request_stop(self) -> None:
         self._stop.set()
         self.inbox.put(("__stop__", None))
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        if self._stop.is_set():  # a second signal: no more waiting for anyone
+            log.warning("%s: second signal %d, exiting now", self.node, signum)
+            os._exit(130)
+        log.info("%s: signal %d, stopping", self.node, signum)
+        self._request_stop()
 
     @property
     def stopping(self) -> bool:
         return self._stop.is_set()
 
-    # -- publishing
+    @property
+    def stopping_event(self) -> threading.Event:
+        """Set when the node was asked to stop: for waits that are not :meth:`next`."""
+        return self._stop
+
+    # -- publishing and logging
 
     def publish(self, key: str, msg: Any) -> None:
+        """Send ``msg`` on ``key`` (in a batch inside :meth:`batching`), record it, count it."""
         data = encode(msg)
+        self._record(key, data, msg)
         if self._batch is not None:
             kind = self._batch_kind.get(key, "?")
             if kind == "?":
@@ -169,8 +229,33 @@ class Node:
                 self._batch.append((kind, key, data))
                 return
         self._put(key, data)
+
+    def log(self, key: str, msg: Any) -> None:
+        """Record ``msg`` on ``key`` without sending it to anyone (states, events, ticks)."""
+        self._record(key, encode(msg), msg)
+
+    def log_all(self, items: Iterable[tuple[str, Any]]) -> None:
+        for key, msg in items:
+            self.log(key, msg)
+
+    def _record(self, key: str, data: bytes, msg: Any) -> None:
         with self._lock:
             self.published[key] += 1
+        stamp = getattr(msg, "stamp_ns", 0)
+        if self.records is not None:
+            self.records.add(key, data, stamp)
+        elif self.sink is not None:
+            self.sink(key, data, stamp)
+
+    def _raw(self, key: str, data: bytes) -> None:
+        """Keep the bytes of an invalid message for the recording, on ``<key>/_invalid``."""
+        invalid = key + "/_invalid"
+        with self._lock:
+            self.published[invalid] += 1
+        if self.records is not None:
+            self.records.add(invalid, data, 0)
+        elif self.sink is not None:
+            self.sink(invalid, data, 0)
 
     def _put(self, key: str, data: bytes) -> None:
         pub = self._pubs.get(key)
@@ -183,10 +268,10 @@ class Node:
 
     @contextlib.contextmanager
     def batching(self):
-        """Within this block, messages that can travel in a Batch (measurements, replies,
-        states, channel events) are held, then sent as one put per kind: a lone message on
-        its own key, several in a ``Batch`` on ``ncs/<run>/batch/<kind>/<node>``. Counts stay
-        per message key, and the recorder records each entry on its own key."""
+        """Within this block, messages that can travel in a Batch (advances, measurements,
+        replies) are held, then sent as one put per kind: a lone message on its own key,
+        several in a ``Batch`` on ``ncs/<run>/batch/<kind>/<node>``. Counts and records stay
+        per message key."""
         if self._batch is not None:  # nested: the outer block sends
             yield
             return
@@ -204,26 +289,56 @@ class Node:
                 else:
                     batch = Batch(entries=tuple(BatchEntry(key=k, payload=d) for k, d in items))
                     self._put(keys.batch(self.run_id, kind, self.node), encode(batch))
-                with self._lock:
-                    for key, _ in items:
-                        self.published[key] += 1
 
-    def status(self, state: NodeState, detail: str = "") -> None:
+    def status(self, state: NodeState, detail: str = "", *, tick: int = 0) -> None:
+        """Publish this node's NodeStatus (also recorded) with its counts so far."""
+        with self._lock:
+            published = dict(self.published)
         msg = NodeStatus(
             node=self.node,
             role=self.role,
             state=state,
             stamp_ns=time.time_ns(),
-            published=dict(self.published),
+            published=published,
             protocol_errors=self.protocol_errors,
             detail=detail,
             pid=os.getpid(),
+            tick=tick,
         )
-        self.session.put(
-            keys.node_status(self.run_id, self.node),
-            encode(msg),
-            congestion_control=zenoh.CongestionControl.BLOCK,
-        )
+        self.publish(keys.node_status(self.run_id, self.node), msg)
+
+    def finish(self, state: NodeState, detail: str = "") -> bool:
+        """The end of a node: its final status, every record sent, and the recorder's
+        acknowledgement awaited (up to ACK_TIMEOUT_S, less once the recorder is gone or a
+        signal came); True when the recorder confirmed that it holds everything."""
+        self.status(state, detail)
+        if self.records is None:
+            return True
+        if self.records.error:
+            log.error("%s", self.records.error)
+        try:
+            self.records.flush()
+        except Exception as exc:  # noqa: BLE001 - reported as unconfirmed below
+            log.error("%s: the last records could not be sent: %s", self.node, exc)
+            return False
+        deadline = time.monotonic() + ACK_TIMEOUT_S
+        while not self._ack.wait(POLL_S):
+            if time.monotonic() > deadline or not self._recorder_alive:
+                break
+            if self._stop.is_set():  # interrupted: a short grace for the ack, then go
+                deadline = min(deadline, time.monotonic() + 0.5)
+        ack = self._ack_msg
+        if ack is None:
+            why = (
+                "is gone" if not self._recorder_alive else f"did not answer in {ACK_TIMEOUT_S:g} s"
+            )
+            log.error("%s: the recorder %s: its recording may lack our messages", self.node, why)
+            return False
+        if not ack.complete:
+            log.error("%s: the recorder misses messages of ours: %s", self.node, ack.detail)
+        return ack.complete
+
+    # -- joining
 
     def token(self, node: str | None = None) -> None:
         """Declare this node (or one of its loops) alive: ``ncs/<run>/alive/<node>``."""
@@ -249,10 +364,9 @@ class Node:
         need = run_nodes(scenario)
         seen: set[str] = set()
         ready = threading.Event()
-        prefix = keys.liveliness(self.run_id, "x")[:-1]
 
         def on_token(sample: Any) -> None:
-            who = str(sample.key_expr)[len(prefix) :]
+            who = str(sample.key_expr)[len(self._prefix) :]
             if sample.kind == zenoh.SampleKind.PUT:
                 seen.add(who)
             if need <= seen:
@@ -263,7 +377,7 @@ class Node:
         )
         try:
             deadline = time.monotonic() + timeout_s
-            while not ready.wait(0.05):
+            while not ready.wait(POLL_S):
                 if self._stop.is_set():
                     raise Stop()
                 if time.monotonic() > deadline:
@@ -276,59 +390,84 @@ class Node:
         for n in names:
             self.token(READY_PREFIX + n)
 
+    def need(self, needed: Iterable[str]) -> None:
+        """From now on :meth:`next` raises :class:`Lost` when one of ``needed`` vanishes
+        (LOST_GRACE_S after its token did, unless ``need`` was called again meanwhile)."""
+        self._needed = set(needed)
+        if self._lost is not None and self._lost[0] not in self._needed:
+            self._lost = None
+
+    def watch(self, needed: Iterable[str] = ()) -> None:
+        """Follow the run's liveliness tokens: :meth:`next` keeps :attr:`alive` and raises
+        :class:`Lost` when one of ``needed`` vanishes, and the end of a node stops waiting
+        for a vanished recorder."""
+        self._needed = set(needed)
+
+        def on_token(sample: Any) -> None:
+            who = str(sample.key_expr)[len(self._prefix) :]
+            up = sample.kind == zenoh.SampleKind.PUT
+            if who == "recorder" and not up:
+                self._recorder_alive = False
+            self.inbox.put(("__alive__", (who, up)))
+
+        self._keep.append(
+            self.session.liveliness().declare_subscriber(
+                keys.every_liveliness(self.run_id), on_token, history=True
+            )
+        )
+
     # -- receiving
 
     def subscribe(self, key: str, schema: type | None = None) -> None:
-        """Decode every sample on ``key`` and queue ``(key, msg)``; bad bytes are counted.
+        """Decode and check every sample on ``key`` and queue ``(key, msg)``; a bad one is a
+        protocol error.
 
         Messages of a kind that travels in batches (see ``batching``) are also taken out of
         the batches of that kind whose entries' keys match ``key``."""
-        kind = _batch_kind_of_expr(key)
+        kind = batch_kind_of_expr(key)
         if kind is not None:
             first = kind not in self._batch_filters
-            self._batch_filters.setdefault(kind, []).append((zenoh.KeyExpr(key), schema))
+            self._batch_filters.setdefault(kind, EntryFilter(kind)).add(key, schema)
             if first:
                 self._subscribe_batches(kind)
 
         def on_sample(sample: Any) -> None:
             k = str(sample.key_expr)
+            data = sample.payload.to_bytes()
             try:
-                cls = schema or keys.schema_for(k)
-                msg = decode(cls, sample.payload.to_bytes())
+                msg = self._decode(k, data, schema)
             except ProtocolError as exc:
-                self.inbox.put(("__protocol_error__", (k, str(exc))))
+                self.inbox.put(("__protocol_error__", (k, str(exc), data)))
                 return
             self.inbox.put((k, msg, time.monotonic_ns()))
 
         self._keep.append(self.session.declare_subscriber(key, on_sample))
 
+    def _decode(self, key: str, data: bytes, schema: type | None) -> Any:
+        if self.context is not None:
+            return decode_for(self.context, key, data, schema)
+        return decode(schema or keys.schema_for(key), data)
+
     def _subscribe_batches(self, kind: str) -> None:
-        filters = self._batch_filters[kind]
-        want = keys.BATCH_KINDS[kind]
-        matches: dict[str, type | None | bool] = {}  # entry key -> schema, False: not ours
+        entries = self._batch_filters[kind]
 
         def on_batch(sample: Any) -> None:
             k = str(sample.key_expr)
             arrived = time.monotonic_ns()
+            data = sample.payload.to_bytes()
             try:
-                batch = decode(Batch, sample.payload.to_bytes())
+                batch = decode(Batch, data)
             except ProtocolError as exc:
-                self.inbox.put(("__protocol_error__", (k, str(exc))))
+                self.inbox.put(("__protocol_error__", (k, str(exc), data)))
                 return
             for e in batch.entries:
-                cls = matches.get(e.key)
-                if cls is None and e.key not in matches:
-                    cls = _match(e.key, want, filters)
-                    if len(matches) < 10_000:  # garbage keys must not grow it without end
-                        matches[e.key] = cls
-                if cls is False:
-                    continue
                 try:
-                    if cls is True:
-                        raise ProtocolError(f"batch entry key {e.key!r} is not a {kind} key")
-                    msg = decode(cls or keys.schema_for(e.key), e.payload)
+                    cls = entries.schema_of(e.key)
+                    if cls is None:  # an entry for another subscriber
+                        continue
+                    msg = self._decode(e.key, e.payload, cls)
                 except ProtocolError as exc:
-                    self.inbox.put(("__protocol_error__", (k, str(exc))))
+                    self.inbox.put(("__protocol_error__", (k, str(exc), e.payload)))
                     continue
                 self.inbox.put((e.key, msg, arrived))
 
@@ -336,37 +475,47 @@ class Node:
             self.session.declare_subscriber(keys.every_batch(self.run_id, kind), on_batch)
         )
 
-    def watch_liveliness(self, key: str) -> None:
-        """Queue ``("__alive__", (key, True|False))`` for tokens appearing and vanishing."""
-        import zenoh
-
-        def on_token(sample: Any) -> None:
-            self.inbox.put(
-                ("__alive__", (str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
-            )
-
-        self._keep.append(self.session.liveliness().declare_subscriber(key, on_token, history=True))
-
-    def next(self, timeout: float | None) -> tuple[str, Any] | None:
+    def next(self, timeout: float | None, *, interruptible: bool = True) -> tuple[str, Any] | None:
         """The next inbox item ``(key, msg)``, None on timeout; raises Stop when asked to
-        stop, ahead of any backlog. ``arrived_ns`` is then the item's arrival (monotonic).
+        stop, ahead of any backlog (unless not ``interruptible``: the recorder drains what
+        has arrived), and Lost when a needed node vanished (see :meth:`need`).
+        ``arrived_ns`` is then the item's arrival (monotonic).
 
-        Protocol errors are logged, counted and published as channel events here,
+        Protocol errors are logged, counted, kept raw and published as channel events here,
         once, and never reach the caller.
         """
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            if self._stop.is_set():
+            if interruptible and self._stop.is_set():
                 raise Stop()
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            now = time.monotonic()
+            left = None if deadline is None else max(0.0, deadline - now)
+            if self._lost is not None:
+                if now >= self._lost[1]:
+                    raise Lost(self._lost[0])
+                left = self._lost[1] - now if left is None else min(left, self._lost[1] - now)
             try:
                 item = self.inbox.get(timeout=left)
             except queue.Empty:
-                return None
-            if item[0] == "__stop__":
-                raise Stop()
-            if item[0] == "__protocol_error__":
+                if deadline is not None and time.monotonic() >= deadline:
+                    return None
+                continue
+            head = item[0]
+            if head == "__stop__":
+                if interruptible:
+                    raise Stop()
+                continue
+            if head == "__protocol_error__":
                 self.protocol_error(*item[1])
+                continue
+            if head == "__alive__":
+                who, up = item[1]
+                if up:
+                    self.alive.add(who)
+                else:
+                    self.alive.discard(who)
+                    if who in self._needed and self._lost is None:
+                        self._lost = (who, time.monotonic() + LOST_GRACE_S)
                 continue
             if len(item) == 3:
                 self.arrived_ns = item[2]
@@ -374,10 +523,11 @@ class Node:
             self.arrived_ns = time.monotonic_ns()
             return item
 
-    def protocol_error(self, key: str, detail: str) -> None:
-        """Count a rejected message; log and publish an event for the first ten and then for
-        every thousandth, so that a flood of garbage cannot flood the log or the bus."""
+    def protocol_error(self, key: str, detail: str, data: bytes = b"") -> None:
+        """Count a rejected message and keep its bytes; log and record an event for the first
+        ten and then for every thousandth, so that a flood of garbage cannot flood the log."""
         self.protocol_errors += 1
+        self._raw(key, data)
         n = self.protocol_errors
         if n > 10 and n % 1000:
             return
@@ -389,27 +539,4 @@ class Node:
             kind=ChannelEventKind.PROTOCOL_ERROR,
             detail=f"{self.node} rejected message #{n} on {key}: {detail}"[:500],
         )
-        self.publish(keys.channel_event(self.run_id), ev)
-
-
-def _batch_kind_of_expr(key_expr: str) -> str | None:
-    """The batch kind of the messages a subscription key expression (maybe with ``*``)
-    receives: by the last chunk, as every batchable kind has its own last chunk."""
-    last = key_expr.rsplit("/", 1)[-1]
-    return last if last in keys.BATCH_KINDS else None
-
-
-def _match(entry_key: str, want: str, filters: list[tuple[Any, type | None]]):
-    """For a batch entry: its schema if a subscription wants it, False if none does, True if
-    its key is not one of the batch's kind (a protocol error)."""
-    try:
-        kind = keys.parse(entry_key)[1]
-    except ProtocolError:
-        return True
-    if kind != want:
-        return True
-    ke = zenoh.KeyExpr(entry_key)
-    for expr, schema in filters:
-        if expr.intersects(ke):
-            return schema or keys.KIND_SCHEMA[kind]
-    return False
+        self.log(keys.channel_event(self.run_id), ev)

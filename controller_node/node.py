@@ -19,12 +19,13 @@ import time
 
 from bus.main import node_main
 from bus.net import add_network_flags
-from bus.node import IDLE_TIMEOUT_S, Node, Stop
+from bus.node import IDLE_TIMEOUT_S, Lost, Node, Stop
 from controller_node.core import ControllerLoop
 from schemas import keys
 from schemas import scenario as sc
-from schemas.errors import NcsError
+from schemas.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, NcsError
 from schemas.messages import ChannelEvent, ChannelEventKind, Measurement, NodeState, RunStop
+from schemas.validate import RunContext
 
 log = logging.getLogger(__name__)
 
@@ -35,12 +36,16 @@ def serve(
     hosted = [scenario.loop(n) for n in loops]
     ctrls = {lp.index: ControllerLoop(lp, solver=solver) for lp in hosted}
     k_reply = {lp.index: keys.reply(run_id, lp.name) for lp in hosted}
+    node.context = RunContext.of(scenario, run_id=run_id, ticks=None)
     for lp in hosted:
         node.subscribe(keys.measurement(run_id, lp.name), Measurement)
     node.subscribe(keys.run_stop(run_id), RunStop)
+    node.watch()
     node.join(scenario, [f"controller/{lp.name}" for lp in hosted])
+    node.need({"scheduler"})
     node.status(NodeState.READY, f"loops={','.join(loops)}")
     handled = skipped = 0
+    last: dict[int, int] = {}  # loop -> the tick of the last measurement answered
     k_event = keys.channel_event(run_id)
     try:
         while True:
@@ -55,31 +60,35 @@ def serve(
             with node.batching():  # the replies to what was waiting: one put
                 for msg in batch:
                     if isinstance(msg, Measurement):
-                        if msg.loop not in ctrls:
-                            node.protocol_error(
-                                keys.measurement(run_id, "?"),
-                                f"measurement for loop index {msg.loop} not hosted here",
-                            )
+                        if msg.t <= last.get(msg.loop, -1):  # older than one answered
+                            skipped += 1
+                            node.log(k_event, skipped_event(msg, last[msg.loop]))
                             continue
                         if newest[msg.loop] is not msg:
                             skipped += 1
-                            node.publish(k_event, skipped_event(msg, newest[msg.loop].t))
+                            node.log(k_event, skipped_event(msg, newest[msg.loop].t))
                             continue
                         reply = ctrls[msg.loop].on_measurement(msg, time.time_ns())
                         node.publish(k_reply[msg.loop], reply)
+                        last[msg.loop] = msg.t
                         handled += 1
                     elif isinstance(msg, RunStop):
                         stop = msg
+                        node.need(())  # the scheduler may leave now
                         break
             if stop is not None:  # after the batch went out, so that the counts hold it
-                node.status(
+                ok = node.finish(
                     NodeState.DONE,
                     f"{handled} measurements handled, {skipped} skipped: {stop.reason}",
                 )
-                return 0
+                return EXIT_OK if ok else EXIT_FAILED
     except Stop:
-        node.status(NodeState.DONE, f"interrupted after {handled} measurements")
-        return 130
+        node.finish(NodeState.DONE, f"interrupted after {handled} measurements")
+        return EXIT_INTERRUPTED
+    except Lost as exc:
+        node.finish(NodeState.FAILED, f"{exc}; {handled} measurements handled")
+        log.error("%s: %s", node.node, exc)
+        return EXIT_FAILED
 
 
 def newest_per_loop(batch: list) -> dict[int, Measurement]:

@@ -1,20 +1,24 @@
-"""The recorder process: every message under ``ncs/<run-id>/**`` into one MCAP file.
+"""The recorder process: every message of a run into one MCAP file, and the proof of it.
 
-The recorder's main thread does the recording itself: one FIFO subscriber on
-``ncs/<run-id>/**`` that it drains (no Zenoh callback thread to wake per message, a
-hand-off that costs CPU on every message of the run). The FIFO is bounded: a recorder that
-falls behind blocks Zenoh's delivery, so publishers (congestion control
-BLOCK) slow down instead of anything being lost. A helper thread wakes the
-main thread every 50 ms with a session-local message, so that timeouts and
-SIGINT/SIGTERM are seen while it waits.
+The nodes send what they published and logged in ``RecordBatch`` messages on
+``ncs/<run>/record/<node>`` (``bus.node``): a few per second per node, whatever the run's
+message rate, so the recorder is never on the path of a control message and never holds
+one up. A Zenoh callback takes each batch off the network at once into memory (the budget
+is :data:`BACKLOG_BUDGET_BYTES`; past it the run fails, saying so, rather than slow the
+nodes or lose anything), and the main thread writes the records to a channel per key with
+the protobuf schema of their type; bytes a node could not decode arrive on
+``<key>/_invalid`` and are kept raw, as are batches that are themselves not valid.
 
-Valid messages go to a channel per key expression with the protobuf schema
-of their type; bytes that do not decode are kept too, raw, on
-``<key>/_invalid`` (no schema), and counted as protocol errors. When the run
-stops, the recorder waits for every node's final ``NodeStatus`` and checks
-its per-topic counts against the counts the nodes say they published: a
-single missing message fails the run loudly. The file is finalised (summary,
-index) on every way out, SIGINT and SIGTERM included.
+**The proof.** A node numbers its batches; a gap is a lost batch. Its final ``NodeStatus``
+counts, per key, everything it sent and logged; when it arrives (in the node's last batch),
+the recorder compares the node's counts with what it holds of that node and answers with a
+``RecordAck`` (complete, or what is missing, by how much), which the node waits for before
+it closes its session. The run is over when the ``RunStop`` and the final status of every
+node that took part have arrived (a node whose liveliness token vanished is not waited for),
+or when no record has come for :data:`STALL_S`; the count check, the nodes short of messages
+and those without a final status go into the file's ``recorder`` metadata record, and a
+recording that is not complete fails the recorder (exit 1). The file is finalised (summary,
+index) on every way out, SIGINT and SIGTERM included, after what had arrived is written.
 """
 
 from __future__ import annotations
@@ -24,174 +28,127 @@ import logging
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, defaultdict
 from pathlib import Path
+from typing import Any
 
 from bus.main import node_main
 from bus.net import add_network_flags
-from bus.node import Node, Stop
+from bus.node import POLL_S, Node, Stop, run_nodes
 from ncs.recording.layout import open_writer, run_metadata
 from schemas import keys
+from schemas import messages as m
 from schemas import scenario as sc
-from schemas.errors import ProtocolError, RunError
-from schemas.messages import Batch, NodeState, NodeStatus, RunStop, decode
+from schemas.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, ProtocolError, RunError
+from schemas.messages import NodeState, NodeStatus, RecordAck, RunStop
 
 log = logging.getLogger(__name__)
 
-FINAL_STATUS_TIMEOUT_S = 10.0  # after RunStop: wait this long for the nodes' final counts
-INTERRUPTED_GRACE_S = 2.0  # after SIGINT/SIGTERM (the launcher kills after 10 s)
-FLUSH_EVERY_S = 1.0
-# samples waiting for the main thread, then Zenoh blocks (see above); small, because a waiting
-# sample pins the whole Zenoh receive batch it came in (up to 64 KiB): 8 MiB at most
-FIFO_CAPACITY = 128
-WAKE_PERIOD_S = 0.05
-DRAIN_BATCH = 256
+STALL_S = 10.0  # after the RunStop: give up on nodes once no record has come this long
+INTERRUPTED_GRACE_S = 1.0  # after SIGINT/SIGTERM: what has arrived, and then the file
+BACKLOG_BUDGET_BYTES = 512 << 20  # record batches received and not yet written
+FLUSH_EVERY_S = 1.0  # a killed recorder loses at most the last second
+_FINAL = (NodeState.DONE, NodeState.FAILED)
 
 
 class Recorder:
+    """Writes record batches into the MCAP file and keeps the counts per node and key."""
+
     def __init__(self, writer, run_id: str) -> None:
         self.writer, self.run_id = writer, run_id
-        self.counts: Counter[str] = Counter()
+        self.counts: Counter[str] = Counter()  # per topic, all nodes
+        self.by_node: dict[str, Counter[str]] = defaultdict(Counter)
+        self.next_seq: dict[str, int] = {}
+        self.gaps: dict[str, list[str]] = defaultdict(list)  # node -> lost batch numbers
         self.invalid = 0
-        self.errors = 0
-        self.lock = threading.Lock()
-        self.on_control = None  # callback for RunStop / NodeStatus
+        self.finals: dict[str, NodeStatus] = {}
+        self.first: dict[str, NodeStatus] = {}  # node -> its first status (READY: its loops)
+        self.stop: RunStop | None = None
         self.live = None  # ncs.viz.live.LiveLogger when streaming to Rerun
+        self.last_record = time.monotonic()
+        self._schema: dict[str, str] = {}  # key -> schema name ("" = raw)
+        self._record_pb = m.proto_class(m.RecordBatch)
 
-    def on_sample(self, sample, key: str | None = None) -> None:
-        """Record one Zenoh sample; no exception escapes (counted, logged, and then the
-        count check fails)."""
-        try:
-            self._on_sample(sample, str(sample.key_expr) if key is None else key)
-        except Exception as exc:  # noqa: BLE001 - counted, logged, and fails the count check
-            with self.lock:
-                self.errors += 1
-            log.exception("recorder could not record a sample on %s: %s", sample.key_expr, exc)
+    def _schema_of(self, key: str) -> str:
+        name = self._schema.get(key)
+        if name is None:
+            name = ""
+            if not key.endswith("/_invalid"):
+                try:
+                    run_id, kind, _ = keys.parse(key)
+                except ProtocolError:
+                    run_id, kind = "", ""
+                cls = keys.KIND_SCHEMA.get(kind) if run_id == self.run_id else None
+                if cls is not None and kind not in ("batch", "record", "ack"):
+                    name = cls.schema_name
+            if len(self._schema) < 100_000:
+                self._schema[key] = name
+        return name
 
-    def _on_sample(self, sample, key: str) -> None:
-        if self.writer.closed:  # the run is over and the file final: nothing more goes in
-            return
-        self.record(key, sample.payload.to_bytes(), time.time_ns())
-
-    def record(
-        self, key: str, data: bytes, now: int, *, batch_kind: str | None = None, via: str = ""
-    ) -> None:
-        """One message on its key; a Batch is recorded entry by entry on the entries' keys
-        (each must be a key of this run of the batch's kind), never as a topic of its own;
-        a bad entry is kept raw on ``<batch key>/_invalid`` (``via``)."""
-        try:
-            run_id, kind, _ = keys.parse(key)
-            if run_id != self.run_id:
-                raise ProtocolError(f"{key} is not a key of run {self.run_id}")
-            if batch_kind is not None and kind != keys.BATCH_KINDS[batch_kind]:
-                raise ProtocolError(f"a {batch_kind} batch holds an entry on {key}")
-            cls = keys.KIND_SCHEMA[kind]
-            if cls is None:
-                raise ProtocolError(f"{key} carries no messages")
-            msg = decode(cls, data)
-        except ProtocolError as exc:
-            self._invalid(via or key, data, now, exc)
-            return
-        if isinstance(msg, Batch) and batch_kind is None:
-            bkind = key.split("/")[3]  # ncs/<run>/batch/<kind>/<node>
-            for e in msg.entries:
-                self.record(e.key, e.payload, now, batch_kind=bkind, via=key)
-            return
-        self.writer.write(
-            key,
-            cls.schema_name,
-            data,
-            log_time_ns=now,
-            publish_time_ns=getattr(msg, "stamp_ns", 0) or now,
-        )
-        with self.lock:
-            self.counts[key] += 1
-        if self.live is not None:
-            self.live.on_message(key, msg, now)
-        if isinstance(msg, NodeStatus | RunStop) and self.on_control is not None:
-            self.on_control(key, msg)
-
-    def _invalid(self, key: str, data: bytes, now: int, exc: Exception) -> None:
-        with self.lock:
+    def write(self, key: str, data: bytes, log_ns: int, publish_ns: int, node: str) -> None:
+        """One record of ``node``; a key that is not one of the run's is kept raw."""
+        schema = self._schema_of(key)
+        topic = key if schema or key.endswith("/_invalid") else key + "/_invalid"
+        self.writer.write(topic, schema, data, log_time_ns=log_ns, publish_time_ns=publish_ns)
+        self.counts[topic] += 1
+        self.by_node[node][key] += 1
+        if not schema:
             self.invalid += 1
-            n = self.invalid
-        if n <= 10 or n % 1000 == 0:  # a flood of garbage must not flood the log
-            log.error("protocol error #%d on %s: %s (kept raw on %s/_invalid)", n, key, exc, key)
-        self.writer.write(key + "/_invalid", "", data, log_time_ns=now)
+        elif schema in ("ncs.v1.NodeStatus", "ncs.v1.RunStop") or self.live is not None:
+            self._control(key, schema, data, log_ns)
 
+    def _control(self, key: str, schema: str, data: bytes, log_ns: int) -> None:
+        try:
+            msg = m.decode(schema, data)
+        except ProtocolError as exc:
+            log.error("record on %s does not decode: %s", key, exc)
+            return
+        if self.live is not None:
+            self.live.on_message(key, msg, log_ns)
+        if isinstance(msg, NodeStatus) and msg.node != "recorder":
+            self.first.setdefault(msg.node, msg)
+            if msg.state in _FINAL:
+                self.finals[msg.node] = msg
+        elif isinstance(msg, RunStop):
+            self.stop = msg
 
-class SampleFifo:
-    """The recorder's receive path (see the module docstring): ``wait`` records every
-    sample that arrives and returns the next control item (RunStop, NodeStatus) the
-    recorder queued in ``node.inbox``, or None after ``timeout``; raises Stop when asked."""
+    def on_batch(self, key: str, data: bytes) -> str | None:
+        """One RecordBatch sample; the node whose final status it brought, if any."""
+        self.last_record = time.monotonic()
+        try:
+            _, kind, node = keys.parse(key)
+            batch = self._record_pb.FromString(data)
+            if kind != "record" or batch.node != node:
+                raise ProtocolError(f"a record batch of {batch.node!r} on {key}")
+        except Exception as exc:  # noqa: BLE001 - any bad batch is kept raw and counted
+            self.invalid += 1
+            if self.invalid <= 10 or self.invalid % 1000 == 0:
+                log.error("protocol error #%d on %s: %s (kept raw)", self.invalid, key, exc)
+            self.writer.write(key + "/_invalid", "", data, log_time_ns=time.time_ns())
+            return None
+        expected = self.next_seq.get(node, 0)
+        if batch.seq != expected:
+            self.gaps[node].append(f"{expected}..{batch.seq - 1}" if batch.seq > expected else "?")
+        self.next_seq[node] = batch.seq + 1
+        had_final = node in self.finals
+        for r in batch.records:
+            self.write(r.key, r.payload, r.log_time_ns, r.publish_time_ns, node)
+        return node if node in self.finals and not had_final else None
 
-    def __init__(self, node: Node, rec: Recorder, run_id: str) -> None:
-        import zenoh
-
-        self.node, self.rec = node, rec
-        # not an ncs key (keys.parse rejects it), and it never leaves this session
-        self.wake_key = f"{keys.everything(run_id)[:-3]}/_local/recorder-wake"
-        self.sub = node.session.declare_subscriber(
-            keys.everything(run_id), zenoh.handlers.FifoChannel(FIFO_CAPACITY)
-        )
-        self._done = threading.Event()
-        self._waiting = False  # the main thread is blocked in recv(): only then wake it
-        self._local = zenoh.Locality.SESSION_LOCAL
-        self._waker = threading.Thread(target=self._wake, name="recorder-wake", daemon=True)
-        self._waker.start()
-
-    def _wake(self) -> None:
-        # (waking only a waiting main thread: wake-ups must not fill the FIFO while nobody
-        # drains it, e.g. during the join, or Zenoh would block delivering real messages)
-        while not self._done.wait(WAKE_PERIOD_S):
-            if not self._waiting:
-                continue
-            try:
-                self.node.session.put(self.wake_key, b"", allowed_destination=self._local)
-            except Exception:  # noqa: BLE001 - the session is closing: nothing left to wake
-                return
-
-    def close(self) -> None:
-        self._done.set()
-        self._waker.join(timeout=1.0)
-
-    def _handle(self, sample) -> None:
-        key = str(sample.key_expr)
-        if key != self.wake_key:
-            self.rec.on_sample(sample, key)
-
-    def wait(self, timeout: float):
-        deadline = time.monotonic() + timeout
-        while True:
-            more = False
-            for _ in range(DRAIN_BATCH):  # first, what is there (in bounded batches, so
-                sample = self.sub.try_recv()  # that a busy recorder still flushes on time)
-                if sample is None:
-                    break
-                self._handle(sample)
-            else:
-                more = True
-            item = self.node.next(0.0)  # raises Stop only after a drain
-            if item is not None or time.monotonic() >= deadline:
-                return item
-            if more:
-                continue
-            self._waiting = True
-            sample = self.sub.recv()  # a wake-up comes within WAKE_PERIOD_S
-            self._waiting = False
-            self._handle(sample)
-
-
-def check_counts(recorded: Counter, finals: dict[str, NodeStatus]) -> list[str]:
-    """Topics where the recorder holds fewer messages than the nodes published."""
-    expected: Counter[str] = Counter()
-    for st in finals.values():
-        expected.update(st.published)
-    return [
-        f"{topic}: published {n}, recorded {recorded.get(topic, 0)}"
-        for topic, n in sorted(expected.items())
-        if recorded.get(topic, 0) < n
-    ]
+    def missing(self, node: str) -> list[str]:
+        """What the recording lacks of what ``node``'s final status counts."""
+        final = self.finals.get(node)
+        if final is None:
+            return []
+        got = self.by_node.get(node, Counter())
+        out = [
+            f"{node}: {key}: published {n}, recorded {got.get(key, 0)}"
+            for key, n in sorted(final.published.items())
+            if got.get(key, 0) < n
+        ]
+        if self.gaps.get(node):
+            out.append(f"{node}: record batches lost: {', '.join(self.gaps[node])}")
+        return out
 
 
 def live_logger(scenario: sc.Scenario, run_id: str, target: str):
@@ -212,6 +169,41 @@ def live_logger(scenario: sc.Scenario, run_id: str, target: str):
     return LiveLogger(stream, scenario_toml=scenario.text, loops=[lp.name for lp in scenario.loops])
 
 
+class _Backlog:
+    """Record batches taken off the network by the Zenoh callback, for the main thread."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self.bytes = 0
+        self.lock = threading.Lock()
+        self.over: str | None = None
+
+    def on_sample(self, sample: Any) -> None:
+        data = sample.payload.to_bytes()
+        with self.lock:
+            self.bytes += len(data)
+            if self.bytes > BACKLOG_BUDGET_BYTES and self.over is None:
+                self.over = (
+                    f"{self.bytes >> 20} MiB of records wait to be written (budget "
+                    f"{BACKLOG_BUDGET_BYTES >> 20} MiB): the recorder cannot keep up"
+                )
+        self.node.inbox.put((str(sample.key_expr), data, time.monotonic_ns()))
+
+    def done(self, data: bytes) -> None:
+        with self.lock:
+            self.bytes -= len(data)
+
+
+def tokens_of(status: NodeStatus) -> set[str]:
+    """The liveliness tokens of the process that sent ``status``: one per hosted loop for
+    plants and controllers (their READY detail says ``loops=a,b``), else its node name."""
+    if status.role in ("plant", "controller"):
+        for part in status.detail.split():
+            if part.startswith("loops="):
+                return {f"{status.role}/{lp}" for lp in part.removeprefix("loops=").split(",")}
+    return {status.node}
+
+
 def serve(
     *,
     scenario: sc.Scenario,
@@ -226,91 +218,83 @@ def serve(
         out, run_metadata(scenario, run_id=run_id, kind="bus", mode=mode, ticks=ticks)
     )
     rec = Recorder(writer, run_id)
-    if rerun:
-        rec.live = live_logger(scenario, run_id, rerun)
-    rec.on_control = lambda key, msg: node.inbox.put((key, msg))
-    fifo = None
+    node.sink = lambda key, data, stamp: rec.write(
+        key, data, time.time_ns(), stamp or time.time_ns(), "recorder"
+    )
+    backlog = _Backlog(node)
+    interrupted = False
     try:
-        fifo = SampleFifo(node, rec, run_id)
+        if rerun:
+            rec.live = live_logger(scenario, run_id, rerun)
+        node._keep.append(
+            node.session.declare_subscriber(keys.every_record(run_id), backlog.on_sample)
+        )
+        node.watch()
         node.join(scenario)
         node.status(NodeState.READY, f"recording to {out}")
-        started: set[str] = set()
-        finals: dict[str, NodeStatus] = {}
-        stop: RunStop | None = None
-        interrupted = False
         last_flush = time.monotonic()
-        while stop is None:
+        ending_by: float | None = None  # once the run is over: the bound of the wait
+
+        def gone(who: str) -> bool:
+            first = rec.first.get(who)
+            return first is not None and not (tokens_of(first) & node.alive)
+
+        def pending() -> list[str]:
+            return [n for n in rec.first if n not in rec.finals and not gone(n)]
+
+        while True:
+            if backlog.over:
+                raise RunError(backlog.over)
             try:
-                item = fifo.wait(FLUSH_EVERY_S)
+                item = node.next(POLL_S, interruptible=not interrupted)
             except Stop:
                 interrupted = True
-                break
-            if time.monotonic() - last_flush >= FLUSH_EVERY_S:
-                writer.flush()  # a killed recorder loses at most the last second
-                last_flush = time.monotonic()
-            if item is None:
+                ending_by = time.monotonic() + INTERRUPTED_GRACE_S
                 continue
-            _, msg = item
-            if isinstance(msg, RunStop):
-                stop = msg
-            elif isinstance(msg, NodeStatus):
-                started.add(msg.node)
-                if msg.state in (NodeState.DONE, NodeState.FAILED):
-                    finals[msg.node] = msg
-        # the run is over: collect final statuses, then compare counts (short grace period)
-        # after a failed or interrupted run a node may be dead and never report: wait less
-        completed = stop is not None and stop.reason == "completed"
-        grace = FINAL_STATUS_TIMEOUT_S if completed else INTERRUPTED_GRACE_S
-        deadline = time.monotonic() + grace
-        while time.monotonic() < deadline:
-            pending = started - set(finals) - {"recorder"}
-            missing = check_counts(rec.counts, finals)
-            if not pending and not missing:
-                log.info(
-                    "counts complete %.3f s after the run stopped",
-                    grace - (deadline - time.monotonic()),
-                )
-                break
-            try:
-                item = fifo.wait(0.05)
-            except Stop:  # asked to stop while waiting: finish the file now
-                deadline = min(deadline, time.monotonic() + 0.5)
-                time.sleep(0.01)
-                continue
-            if (
-                item
-                and isinstance(item[1], NodeStatus)
-                and item[1].state in (NodeState.DONE, NodeState.FAILED)
-            ):
-                finals[item[1].node] = item[1]
-                started.add(item[1].node)
-        pending = sorted(started - set(finals) - {"recorder"})
-        missing = check_counts(rec.counts, finals)
+            if item is not None:
+                key, data = item
+                backlog.done(data)
+                who = rec.on_batch(key, data)
+                if who is not None:
+                    _ack(node, run_id, rec, who)
+            now = time.monotonic()
+            if now - last_flush >= FLUSH_EVERY_S:
+                writer.flush()
+                last_flush = now
+            if ending_by is None and (rec.stop is not None or gone("scheduler")):
+                ending_by = now + STALL_S
+            if ending_by is not None and item is None:
+                # the run is over: wait for the final statuses while records keep coming
+                if not pending() or now > max(ending_by, rec.last_record + STALL_S):
+                    break
+                if interrupted and now > ending_by:
+                    break
+    finally:
+        missing = [line for who in sorted(rec.finals) for line in rec.missing(who)]
+        no_final = sorted(_without_final(rec, scenario))
+        complete = not missing and not no_final and rec.stop is not None
         total = sum(rec.counts.values())
         writer.add_metadata(
             "recorder",
             {
                 "messages": str(total),
                 "invalid": str(rec.invalid),
-                "stop_reason": stop.reason if stop else ("interrupted" if interrupted else "?"),
-                "nodes_without_final_status": ",".join(pending),
+                "stop_reason": (
+                    rec.stop.reason if rec.stop else ("interrupted" if interrupted else "?")
+                ),
+                "nodes_without_final_status": ",".join(no_final),
                 "missing": "; ".join(missing)[:4000],
-                "count_check": "ok" if not missing else "FAILED",
+                "count_check": "ok" if complete else ("FAILED" if missing else "incomplete"),
             },
         )
-    finally:
-        if fifo is not None:
-            fifo.close()
+        node.status(
+            NodeState.DONE if complete else NodeState.FAILED,
+            f"{total} messages recorded; count check {'ok' if complete else 'FAILED'}",
+        )
         writer.close()
         if rec.live is not None:
             rec.live.stream.flush()
             rec.live.stream.disconnect()
-    # the nodes keep their sessions open until they see this (see Node._linger)
-    node.status(
-        NodeState.FAILED if missing else NodeState.DONE,
-        f"{total} messages recorded; count check {'FAILED' if missing else 'ok'}",
-    )
-    time.sleep(0.2)  # let the final status leave before the session closes
     print(
         f"recorder: {total} messages on {len(rec.counts)} topics in {out}"
         f"{f', {rec.invalid} invalid payloads kept raw' if rec.invalid else ''}",
@@ -318,15 +302,29 @@ def serve(
     )
     if missing:
         raise RunError("recording is missing messages: " + "; ".join(missing[:10]))
-    if pending:
-        print(
-            f"recorder: no final status from {', '.join(pending)} (died?); counts checked "
-            "for the others",
-            file=sys.stderr,
-        )
-    if stop is not None and stop.reason == "failed":
-        return 1
-    return 0 if stop is not None and stop.reason == "completed" else 130
+    if interrupted or (rec.stop is not None and rec.stop.reason == "interrupted"):
+        return EXIT_INTERRUPTED
+    if no_final:
+        raise RunError(f"no final status from {', '.join(no_final)}")
+    if rec.stop is None or rec.stop.reason != "completed":
+        return EXIT_FAILED
+    return EXIT_OK
+
+
+def _ack(node: Node, run_id: str, rec: Recorder, who: str) -> None:
+    """Tell ``who`` whether the recording holds everything its final status counts."""
+    lacking = rec.missing(who)
+    ack = RecordAck(node=who, complete=not lacking, detail="; ".join(lacking)[:2000])
+    node._put(keys.ack(run_id, who), m.encode(ack))
+
+
+def _without_final(rec: Recorder, scenario: sc.Scenario) -> set[str]:
+    """The run's nodes (a plant or controller per loop, the scheduler) of which no process
+    sent a final status."""
+    have: set[str] = set()
+    for who, final in rec.finals.items():
+        have |= tokens_of(rec.first.get(who, final)) | {who}
+    return run_nodes(scenario) - {"recorder"} - have
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,17 +1,19 @@
 """In-process closed loop: every loop of a scenario, the channel, no bus.
 
-This is the reference a co-simulation must match exactly. Each tick runs the
-same pure parts the processes run, in the order messages would cross the bus:
+This is the reference a co-simulation must match exactly. It runs the protocol of a bus run
+in one process, with the same pure parts the processes run, tick by tick:
 
-1. the channel grants the slot's loops (``Tick``),
-2. each granted plant sends its measurement, its controller replies
-   (a sequence or "grant unused"), the channel drops, delays or queues it,
-3. the channel delivers what is due (``Apply``),
-4. every plant applies ``u(t)`` from its buffer or fallback (``PlantState``)
-   and steps to ``x(t+1)``.
+1. the channel's record of the tick (``Tick``, and an idle-slot event);
+2. for each loop granted at ``t``: its ``Advance`` (apply the ticks since its last one, each
+   with what the channel delivers at it: ``PlantState`` and events per tick), its
+   measurement of ``x(t)``, its controller's reply (a sequence or "grant unused"), which the
+   channel drops, delays or queues;
+3. after the last tick, every loop's last ``Advance`` up to the end of the run.
 
-Every message is handed to ``emit(key, msg)``; ``--out`` records them to
-MCAP in the layout of a bus run.
+A loop's states do not depend on when its Advance is computed, only on what the channel
+delivers at each tick, so the bus run, whose loops run ahead of each other, gives the same
+numbers. Every message is handed to ``emit(key, msg)``; ``--out`` records them to MCAP in
+the layout of a bus run.
 """
 
 from __future__ import annotations
@@ -89,10 +91,11 @@ def simulate(
     loops = scenario.loops
     plants = [PlantLoop(lp, seed=seed) for lp in loops]
     ctrls = [ControllerLoop(lp, solver=solver) for lp in loops]
-    channel = ChannelCore(scenario.channel, seed=seed)
+    channel = ChannelCore(scenario.channel, seed=seed, n_loops=len(loops))
     results = {lp.name: LoopResult(lp.name, lp.index) for lp in loops}
     out = emit or (lambda key, msg: None)
-    k_tick, k_apply, k_event = keys.tick(run_id), keys.apply(run_id), keys.channel_event(run_id)
+    k_tick, k_event = keys.tick(run_id), keys.channel_event(run_id)
+    k_adv = [keys.advance(run_id, lp.name) for lp in loops]
     k_meas = [keys.measurement(run_id, lp.name) for lp in loops]
     k_reply = [keys.reply(run_id, lp.name) for lp in loops]
     k_state = [keys.state(run_id, lp.name) for lp in loops]
@@ -101,30 +104,31 @@ def simulate(
         for ev in evs:
             out(k_event, ev)
 
+    def advance(i: int, t: int, granted: bool) -> None:
+        adv = channel.advance(i, plants[i].pos, t, granted, clock_ns())
+        out(k_adv[i], adv)
+        for state, evs in plants[i].advance(adv, clock_ns()):
+            out(k_state[i], state)
+            events(evs)
+            results[loops[i].name].states.append(state)
+
     start = time.perf_counter_ns()
     for t in range(T):
-        tick, evs = channel.begin(t, clock_ns())
+        tick, evs = channel.tick(t, clock_ns())
         out(k_tick, tick)
         events(evs)
         for i in tick.granted:
+            advance(i, t, True)
             meas = plants[i].measurement(t, clock_ns())
             out(k_meas[i], meas)
             reply = ctrls[i].on_measurement(meas, clock_ns())
             out(k_reply[i], reply)
             results[loops[i].name].replies.append(reply)
             events(channel.submit(reply, t, clock_ns()))
-        apply = channel.apply(t, clock_ns())
-        out(k_apply, apply)
-        by_loop: dict[int, list] = {}
-        for seq in apply.deliveries:
-            by_loop.setdefault(seq.loop, []).append(seq)
-        for i, plant in enumerate(plants):
-            state, evs = plant.apply(t, by_loop.get(i, ()), clock_ns())
-            out(k_state[i], state)
-            events(evs)
-            results[loops[i].name].states.append(state)
         if progress is not None:
             progress(t)
+    for i in range(len(loops)):
+        advance(i, T, False)
     return SimResult(
         scenario=scenario, ticks=T, loops=results, wall_ns=time.perf_counter_ns() - start
     )

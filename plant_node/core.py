@@ -1,7 +1,8 @@
 """The plant side of one loop, without a bus: true plant, sequence buffer, fallbacks (§5).
 
 ``PlantLoop`` is what a plant process runs per loop and what the in-process
-simulation calls directly, so both produce the same numbers.
+simulation calls directly, so both produce the same numbers: :meth:`PlantLoop.advance`
+applies an ``Advance`` (the ticks ``t_apply .. t-1``, each with its deliveries).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from dynamics.models import PlantSim, compile_model
 from dynamics.numeric import NumericFunction
 from plant_node.buffer import Offer, SequenceBuffer
 from schemas.messages import (
+    Advance,
     ChannelEvent,
     ChannelEventKind,
     ControlSequence,
@@ -43,6 +45,7 @@ class PlantLoop:
         self.buffer = SequenceBuffer(loop.m, underrun=loop.underrun)
         self.V = NumericFunction(make_V(loop))
         self.diverged_at: int | None = None  # first t with a non-finite x(t)
+        self.pos = 0  # every tick before this one is applied
 
     @property
     def x(self) -> np.ndarray:
@@ -109,6 +112,21 @@ class PlantLoop:
             log.warning("loop %s: %s", self.loop.name, detail)
             events.append(self._event(t, stamp_ns, ChannelEventKind.DIVERGED, detail))
         return state, events
+
+    def advance(self, adv: Advance, stamp_ns: int) -> list[tuple[PlantState, list[ChannelEvent]]]:
+        """Apply the ticks ``adv.t_apply .. adv.t - 1``, each with the sequences delivered at
+        it: the state and events of each tick. ``adv`` must start where the last one ended."""
+        if adv.t_apply != self.pos:
+            raise ValueError(
+                f"loop {self.loop.name}: an advance from t={adv.t_apply}, but every tick "
+                f"before t={self.pos} (and none after) is applied"
+            )
+        by_t: dict[int, list[ControlSequence]] = {}
+        for d in adv.deliveries:
+            by_t.setdefault(d.t, []).append(d.sequence)
+        out = [self.apply(t, by_t.get(t, ()), stamp_ns) for t in range(adv.t_apply, adv.t)]
+        self.pos = adv.t
+        return out
 
     def _event(self, t: int, stamp_ns: int, kind: ChannelEventKind, detail: str) -> ChannelEvent:
         return ChannelEvent(t=t, stamp_ns=stamp_ns, loop=self.loop.index, kind=kind, detail=detail)

@@ -1,10 +1,11 @@
 """The plant process: hosts one or more loops' plants on the bus (spec §5).
 
-On a ``Tick`` it sends the measurement of each granted loop it hosts; on the
-``Apply`` of that tick it offers the delivered sequences to each loop's
-buffer, applies ``u(t)`` and publishes the ``PlantState`` (after the
-measurements of the next tick if that Tick is already in). Logic:
-plant_node.core.
+On an ``Advance`` of a loop it hosts, it applies the ticks the Advance names (each with the
+sequences delivered at it: ``plant_node.core``), records each tick's ``PlantState`` and
+events, and, when the Advance grants the loop its next tick, sends that tick's measurement
+to the controller. Advances of one loop are applied in order (one that overtook its
+predecessor waits for it). The run ends with the ``RunStop``; a vanished scheduler ends the
+plant too.
 """
 
 from __future__ import annotations
@@ -15,99 +16,109 @@ import time
 
 from bus.main import node_main
 from bus.net import add_network_flags
-from bus.node import IDLE_TIMEOUT_S, Node, Stop
+from bus.node import IDLE_TIMEOUT_S, Lost, Node, Stop
 from plant_node.core import PlantLoop
 from schemas import keys
 from schemas import scenario as sc
-from schemas.errors import NcsError
-from schemas.messages import Apply, NodeState, RunStop, Tick
+from schemas.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, NcsError
+from schemas.messages import Advance, NodeState, RunStop
+from schemas.validate import RunContext
 
 log = logging.getLogger(__name__)
 
-STOP_DRAIN_S = 5.0  # after RunStop: wait this long at most for the Apply messages before it
+STOP_DRAIN_S = 5.0  # after RunStop: wait this long at most for the Advances before it
+
+
+class PlantNode:
+    """The loops of one plant process and their pending Advances."""
+
+    def __init__(self, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -> None:
+        self.node = node
+        hosted = [scenario.loop(n) for n in loops]
+        self.plants = {lp.index: PlantLoop(lp, seed=scenario.run.seed) for lp in hosted}
+        self.k_meas = {lp.index: keys.measurement(run_id, lp.name) for lp in hosted}
+        self.k_state = {lp.index: keys.state(run_id, lp.name) for lp in hosted}
+        self.k_event = keys.channel_event(run_id)
+        self.held: dict[int, dict[int, Advance]] = {i: {} for i in self.plants}
+        node.context = RunContext.of(scenario, run_id=run_id, ticks=None)
+        for lp in hosted:
+            node.subscribe(keys.advance(run_id, lp.name), Advance)
+        node.subscribe(keys.run_stop(run_id), RunStop)
+
+    def on_advance(self, adv: Advance) -> None:
+        plant = self.plants[adv.loop]
+        if adv.t_apply < plant.pos or adv.t_apply in self.held[adv.loop]:
+            self.node.protocol_error(
+                keys.advance(self.node.run_id, plant.loop.name),
+                f"an advance from t={adv.t_apply} again (applied up to t={plant.pos})",
+            )
+            return
+        if adv.t_apply != plant.pos:  # it overtook the one before it: apply that first
+            self.held[adv.loop][adv.t_apply] = adv
+            return
+        while adv is not None:
+            now = time.time_ns()
+            for state, events in plant.advance(adv, now):
+                self.node.log(self.k_state[adv.loop], state)
+                self.node.log_all((self.k_event, ev) for ev in events)
+            if adv.granted:
+                self.node.publish(self.k_meas[adv.loop], plant.measurement(adv.t, time.time_ns()))
+            adv = self.held[adv.loop].pop(plant.pos, None)
+
+    def applied(self) -> int:
+        """Every hosted loop has applied the ticks before this one."""
+        return min(p.pos for p in self.plants.values())
 
 
 def serve(*, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node) -> int:
-    hosted = [scenario.loop(n) for n in loops]
-    plants = {lp.index: PlantLoop(lp, seed=scenario.run.seed) for lp in hosted}
-    k_meas = {lp.index: keys.measurement(run_id, lp.name) for lp in hosted}
-    k_state = {lp.index: keys.state(run_id, lp.name) for lp in hosted}
-    k_event = keys.channel_event(run_id)
-    node.subscribe(keys.tick(run_id), Tick)
-    node.subscribe(keys.apply(run_id), Apply)
-    node.subscribe(keys.run_stop(run_id), RunStop)
-    node.join(scenario, [f"plant/{lp.name}" for lp in hosted])
+    plant = PlantNode(scenario, run_id, loops, node)
+    node.watch()
+    node.join(scenario, [f"plant/{n}" for n in loops])
+    node.need({"scheduler"})
     node.status(NodeState.READY, f"loops={','.join(loops)}")
-    applied = -1
-    early: list[Tick] = []  # ticks waiting for the Apply of the tick before them
-    # states and events of the last Apply not sent yet: when the next Tick has already
-    # arrived (lockstep), its measurements go first, since the run waits for them
-    pending: list[tuple[str, object]] = []
-
-    def flush() -> None:
-        with node.batching():  # one put per kind for all hosted loops
-            for key, out in pending:
-                node.publish(key, out)
-        pending.clear()
-
     stop: RunStop | None = None
     stop_by = 0.0
     try:
-        while True:
+        while stop is None or plant.applied() < stop.ticks_done:
             wait = IDLE_TIMEOUT_S if stop is None else max(0.0, stop_by - time.monotonic())
-            item = node.next(0.0 if pending else wait)
+            item = node.next(wait)
             if item is None:
-                if pending:
-                    flush()
-                    continue
-                if stop is not None:  # an Apply before the RunStop never came
+                if stop is not None:  # an Advance before the RunStop never came
                     log.warning(
-                        "%s: stopping at t=%d; the Apply of t=%d never arrived",
+                        "%s: stopping at t=%d; the run stopped at t=%d",
                         node.node,
-                        applied,
-                        stop.ticks_done - 1,
+                        plant.applied(),
+                        stop.ticks_done,
                     )
                     break
                 raise NcsError(
                     f"{node.node}: no message from the scheduler for {IDLE_TIMEOUT_S:.0f} s"
                 )
-            _, msg = item
-            if isinstance(msg, Tick):
-                # x(t) exists once u(t-1) is applied: a Tick that overtook the Apply of the
-                # tick before waits for it
-                early.append(msg)
-            elif isinstance(msg, Apply):
-                if msg.t <= applied:
-                    continue
-                flush()
-                applied = msg.t
-                by_loop: dict[int, list] = {}
-                for seq in msg.deliveries:
-                    by_loop.setdefault(seq.loop, []).append(seq)
-                for i, plant in plants.items():
-                    state, evs = plant.apply(msg.t, by_loop.get(i, ()), time.time_ns())
-                    pending.append((k_state[i], state))
-                    pending.extend((k_event, ev) for ev in evs)
-            elif isinstance(msg, RunStop):
-                # the RunStop may overtake the last Apply (other key, other route): apply
-                # every tick the run did before stopping, for at most STOP_DRAIN_S
-                stop, stop_by = msg, time.monotonic() + STOP_DRAIN_S
-            while early and early[0].t <= applied + 1:
-                tick = early.pop(0)
-                with node.batching():
-                    for i in tick.granted:
-                        if i in plants:
-                            m = plants[i].measurement(tick.t, time.time_ns())
-                            node.publish(k_meas[i], m)
-            if stop is not None and applied >= stop.ticks_done - 1:
+            with node.batching():  # the measurements of what is waiting: one put
+                while item is not None:
+                    msg = item[1]
+                    if isinstance(msg, Advance):
+                        plant.on_advance(msg)
+                    elif isinstance(msg, RunStop):
+                        # the RunStop may overtake the last Advances (other key): apply
+                        # every tick the run did before stopping, for at most STOP_DRAIN_S
+                        stop, stop_by = msg, time.monotonic() + STOP_DRAIN_S
+                        node.need(())  # the scheduler may leave now
+                        if msg.reason != "completed":
+                            break
+                    item = node.next(0.0)
+            if stop is not None and stop.reason != "completed":
                 break
-        flush()
-        node.status(NodeState.DONE, f"stopped at t={applied}: {stop.reason}")
-        return 0
+        reason = stop.reason if stop is not None else "?"
+        ok = node.finish(NodeState.DONE, f"stopped at t={plant.applied()}: {reason}")
+        return EXIT_OK if ok else EXIT_FAILED
     except Stop:
-        flush()
-        node.status(NodeState.DONE, f"interrupted after t={applied}")
-        return 130
+        node.finish(NodeState.DONE, f"interrupted after t={plant.applied()}")
+        return EXIT_INTERRUPTED
+    except Lost as exc:
+        node.finish(NodeState.FAILED, f"{exc}; stopped at t={plant.applied()}")
+        log.error("%s: %s", node.node, exc)
+        return EXIT_FAILED
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,9 +1,27 @@
-"""The channel without a bus: periodic grants, seeded impairments, delivery queue (§5).
+"""The channel without a bus: grants of the slot table, seeded impairments, per-loop delivery
+queues, and when a loop's plant must be told to advance (spec §5).
 
-Impairments are drawn per packet from a generator seeded by ``(seed, loop,
-t_sent)``, so a packet's fate does not depend on the order in which replies
-arrive (real time mode) and the in-process run draws exactly what the
-scheduler process draws.
+Impairments are drawn per packet from a generator seeded by ``(seed, loop, t_sent)``, so a
+packet's fate does not depend on the order in which replies arrive (real time) nor on how
+far other loops have got (lockstep), and the in-process run draws exactly what the scheduler
+process draws.
+
+**Why each loop is its own group.** A loop's grants come from a static slot table (a
+function of the tick alone) and the fate of its packets from ``(seed, loop, t_sent)``; its
+plant, controller and delivery queue are its own. So nothing in loop ``i``'s evolution
+depends on another loop, and in lockstep loop ``i``'s tick ``t + 1`` may begin as soon as
+its own tick ``t`` is done (spec §5, "Time in a co-simulation run"). :attr:`ChannelCore.groups`
+is the partition of the loops into groups whose grants depend on each other; a channel whose
+grants at ``t`` depend on several loops' states (contention, event-triggered access) must put
+those loops in one group, which the scheduler then advances together.
+
+**When an Advance is due.** A loop's plant applies ticks only when the scheduler sends it an
+``Advance`` (apply ``t_apply .. t-1``, then tick ``t`` begins). In lockstep
+(:meth:`ChannelCore.next_stop`) a loop is advanced straight to its next grant: between grants
+nothing reaches its plant but deliveries, and all of those come from replies already
+submitted, so one message carries them all. In real time (:meth:`ChannelCore.due_now`) a
+loop is advanced at the start of every tick that grants it or that follows a tick with a
+delivery for it, so a plant applies a sequence one tick after it was delivered at the latest.
 """
 
 from __future__ import annotations
@@ -13,11 +31,12 @@ from collections import defaultdict
 import numpy as np
 
 from schemas.messages import (
-    Apply,
+    Advance,
     ChannelEvent,
     ChannelEventKind,
     ControllerReply,
     ControlSequence,
+    Delivery,
     ReplyKind,
     Tick,
 )
@@ -27,12 +46,28 @@ IMPAIRMENT_STREAM = 2
 
 
 class ChannelCore:
-    def __init__(self, channel: ChannelSpec, *, seed: int) -> None:
+    def __init__(self, channel: ChannelSpec, *, seed: int, n_loops: int) -> None:
         self.spec = channel
         self.seed = seed
-        self._queue: dict[int, list[ControlSequence]] = defaultdict(list)
+        self.n_loops = n_loops
+        # loop -> due tick -> sequences
+        self._queue: list[defaultdict[int, list[ControlSequence]]] = [
+            defaultdict(list) for _ in range(n_loops)
+        ]
+        # the next tick at which each loop is granted, per slot (for next_stop)
+        self._granted_slots: list[list[int]] = [
+            [s for s, slot in enumerate(channel.slots) if i in slot] for i in range(n_loops)
+        ]
 
-    def begin(self, t: int, stamp_ns: int) -> tuple[Tick, list[ChannelEvent]]:
+    @property
+    def groups(self) -> list[list[int]]:
+        """Loops whose grants depend on each other; with a static slot table, each loop alone."""
+        return [[i] for i in range(self.n_loops)]
+
+    # -- the slot table
+
+    def tick(self, t: int, stamp_ns: int) -> tuple[Tick, list[ChannelEvent]]:
+        """The record of tick ``t`` (its slot's grants) and its idle-slot event, if any."""
         slot = t % self.spec.period
         granted = self.spec.slots[slot]
         events = []
@@ -42,12 +77,46 @@ class ChannelCore:
             )
         return Tick(t=t, stamp_ns=stamp_ns, granted=tuple(granted), slot=slot), events
 
+    def granted(self, loop: int, t: int) -> bool:
+        return loop in self.spec.slots[t % self.spec.period]
+
+    def next_grant(self, loop: int, t: int) -> int | None:
+        """The first tick ``>= t`` at which ``loop`` is granted (None: never)."""
+        slots = self._granted_slots[loop]
+        if not slots:
+            return None
+        period = self.spec.period
+        base, s = divmod(t, period)
+        for g in slots:
+            if g >= s:
+                return base * period + g
+        return (base + 1) * period + slots[0]
+
+    def next_stop(self, loop: int, start: int, limit: int) -> tuple[int, bool]:
+        """Lockstep: the tick the next Advance of ``loop`` begins, and whether it is a grant:
+        the loop's first grant at or after ``start`` (the tick after the last grant it used,
+        0 at first), or ``limit`` (the end of the run, or the lead bound) if that comes
+        first."""
+        g = self.next_grant(loop, start)
+        if g is not None and g < limit:
+            return g, True
+        return limit, False
+
+    def due_now(self, loop: int, pos: int, t: int) -> bool:
+        """Real time: whether ``loop`` (applied up to ``pos``) must be advanced at the start
+        of tick ``t``: it is granted at ``t``, or a sequence is due for it before ``t``."""
+        if self.granted(loop, t):
+            return True
+        q = self._queue[loop]
+        return any(pos <= due < t for due in q)
+
+    # -- replies and deliveries
+
     def submit(self, reply: ControllerReply, t: int, stamp_ns: int) -> list[ChannelEvent]:
         """A controller's reply to the grant of tick ``reply.t``, handled at tick ``t``.
 
-        A grant left unused makes no event: the reply (kind ``UNUSED_GRANT``) already says
-        so in the recording, and the event was one more message on the bus per loop and
-        tick for Algorithm 1 loops inside a block (recordings made before still hold them).
+        A grant left unused makes no event: the reply (kind ``UNUSED_GRANT``) already says so
+        in the recording.
         """
         if reply.kind == ReplyKind.UNUSED_GRANT:
             return []
@@ -68,7 +137,7 @@ class ChannelCore:
         if sp.delay_ticks and rng.random() < sp.delay_probability:
             delay = sp.delay_ticks
         due = max(t, seq.t_sent + delay)
-        self._queue[due].append(seq)
+        self._queue[seq.loop][due].append(seq)
         if due > seq.t_sent:
             return [
                 event(
@@ -82,12 +151,29 @@ class ChannelCore:
             ]
         return []
 
-    def apply(self, t: int, stamp_ns: int) -> Apply:
-        due = sorted(self._queue.pop(t, []), key=lambda s: (s.loop, s.t_sent))
-        return Apply(t=t, stamp_ns=stamp_ns, deliveries=tuple(due))
+    def take(self, loop: int, t_from: int, t_to: int) -> list[Delivery]:
+        """The sequences due for ``loop`` at ticks ``t_from <= t < t_to``, out of the queue,
+        by tick, then by the tick they were sent."""
+        q = self._queue[loop]
+        out = []
+        for due in sorted(d for d in q if t_from <= d < t_to):
+            for seq in sorted(q.pop(due), key=lambda s: s.t_sent):
+                out.append(Delivery(t=due, sequence=seq))
+        return out
+
+    def advance(self, loop: int, t_apply: int, t: int, granted: bool, stamp_ns: int) -> Advance:
+        """The Advance of ``loop``: apply ``t_apply .. t-1`` with what is due, then ``t``."""
+        return Advance(
+            loop=loop,
+            t_apply=t_apply,
+            t=t,
+            granted=granted,
+            deliveries=tuple(self.take(loop, t_apply, t)),
+            stamp_ns=stamp_ns,
+        )
 
     def pending(self) -> int:
-        return sum(len(v) for v in self._queue.values())
+        return sum(len(v) for q in self._queue for v in q.values())
 
 
 def event(

@@ -7,6 +7,7 @@ All times are ``time.monotonic_ns()``.
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 
@@ -29,9 +30,14 @@ class Clock:
     def tick_start_ns(self, t: int) -> int:
         return self.t0_ns + t * self.period_ns
 
-    def wait_until(self, t_ns: int) -> None:
+    def wait_until(self, t_ns: int, *, stop: threading.Event | None = None) -> None:
+        """Sleep until ``t_ns`` (monotonic), or until ``stop`` is set."""
         while (left := t_ns - time.monotonic_ns()) > 0:
-            time.sleep(min(left / 1e9, 0.05))
+            if stop is not None:
+                if stop.wait(min(left / 1e9, 0.05)):
+                    return
+            else:
+                time.sleep(min(left / 1e9, 0.05))
 
     def reply_deadline_ns(self, t: int) -> int:
         return self.tick_start_ns(t) + int(self.period_ns * self.deadline_fraction)

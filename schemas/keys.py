@@ -2,23 +2,28 @@
 
 All keys live under ``ncs/<run_id>/``::
 
-    ncs/<run>/clock/tick                   Tick
-    ncs/<run>/channel/apply                Apply
-    ncs/<run>/channel/event                ChannelEvent
-    ncs/<run>/loop/<loop>/measurement      Measurement
-    ncs/<run>/loop/<loop>/reply            ControllerReply
-    ncs/<run>/loop/<loop>/state            PlantState
-    ncs/<run>/node/<node>                  NodeStatus   (node may hold "/": plant/alg1)
+    ncs/<run>/loop/<loop>/advance          Advance          scheduler -> plant
+    ncs/<run>/loop/<loop>/measurement      Measurement      plant -> controller
+    ncs/<run>/loop/<loop>/reply            ControllerReply  controller -> scheduler
+    ncs/<run>/run/start                    RunStart         scheduler -> every node
+    ncs/<run>/run/stop                     RunStop          scheduler -> every node
+    ncs/<run>/node/<node>                  NodeStatus       (node may hold "/": plant/alg1)
     ncs/<run>/alive/<node>                 liveliness token, no message
-    ncs/<run>/run/start                    RunStart
-    ncs/<run>/run/stop                     RunStop
-    ncs/<run>/batch/<kind>/<node>          Batch of several messages of one kind (measurement,
-                                           reply, state or event) that a node hosting several
-                                           loops publishes at once; never an MCAP topic: the
-                                           recorder records each entry on its own key
+    ncs/<run>/batch/<kind>/<node>          Batch of several messages of one kind that a node
+                                           hosting several loops publishes at once
+    ncs/<run>/record/<node>                RecordBatch      node -> recorder
+    ncs/<run>/ack/<node>                   RecordAck        recorder -> node
 
-The same strings are the MCAP channel topics and the Rerun entity paths. :data:`KIND_SCHEMA`
-is the one topic -> schema table; :func:`schema_for` reads it for a key.
+and keys that only the recording holds (a node logs them, nobody receives them):
+
+    ncs/<run>/clock/tick                   Tick             scheduler: the slot of a tick
+    ncs/<run>/loop/<loop>/state            PlantState       plant: what it did at a tick
+    ncs/<run>/channel/event                ChannelEvent     any node: drops, underruns, ...
+    ncs/<run>/channel/apply                Apply            (recordings made before Advance)
+
+Batches, record batches and acks are never MCAP topics: the recorder records each entry on
+its own key. The other strings are the MCAP channel topics and the Rerun entity paths.
+:data:`KIND_SCHEMA` is the one topic -> schema table; :func:`schema_for` reads it for a key.
 
 Run ids, loop names and node-name segments are made of ASCII letters, digits, ``-``, ``_`` and
 ``.``: anything else (``/ * $ ? #``, spaces, empty) would change the meaning of a key
@@ -52,6 +57,9 @@ KIND_SCHEMA: dict[str, type | None] = {
     "run_start": m.RunStart,
     "run_stop": m.RunStop,
     "batch": m.Batch,
+    "advance": m.Advance,
+    "record": m.RecordBatch,
+    "ack": m.RecordAck,
 }
 
 # (kind, fixed tail) for keys ncs/<run>/<a>/<b> without a variable part
@@ -62,9 +70,12 @@ _FIXED: dict[tuple[str, str], str] = {
     ("run", "start"): "run_start",
     ("run", "stop"): "run_stop",
 }
-_LOOP_KINDS = ("measurement", "reply", "state")
+_LOOP_KINDS = ("advance", "measurement", "reply", "state")
+# first segment after the run -> kind, for keys ncs/<run>/<segment>/<node>
+_NODE_KEYS = {"node": "node_status", "alive": "liveliness", "record": "record", "ack": "ack"}
 # batch kind -> the kind (of KIND_SCHEMA) every entry of such a batch must have
 BATCH_KINDS: dict[str, str] = {
+    "advance": "advance",
     "measurement": "measurement",
     "reply": "reply",
     "state": "state",
@@ -127,6 +138,11 @@ def channel_event(run_id: str) -> str:
     return f"{_run(run_id)}/channel/event"
 
 
+def advance(run_id: str, loop_name: str) -> str:
+    """``ncs/<run>/loop/<loop>/advance``: scheduler to plant."""
+    return f"{_run(run_id)}/loop/{check_loop_name(loop_name)}/advance"
+
+
 def measurement(run_id: str, loop_name: str) -> str:
     """``ncs/<run>/loop/<loop>/measurement``: plant to controller."""
     return f"{_run(run_id)}/loop/{check_loop_name(loop_name)}/measurement"
@@ -150,6 +166,21 @@ def node_status(run_id: str, node: str) -> str:
 def liveliness(run_id: str, node: str) -> str:
     """``ncs/<run>/alive/<node>``: a node's liveliness token."""
     return f"{_run(run_id)}/alive/{check_node_name(node)}"
+
+
+def record(run_id: str, node: str) -> str:
+    """``ncs/<run>/record/<node>``: a node's RecordBatches, to the recorder."""
+    return f"{_run(run_id)}/record/{check_node_name(node)}"
+
+
+def every_record(run_id: str) -> str:
+    """``ncs/<run>/record/**``: the RecordBatches of every node (what the recorder takes)."""
+    return f"{_run(run_id)}/record/**"
+
+
+def ack(run_id: str, node: str) -> str:
+    """``ncs/<run>/ack/<node>``: the recorder's RecordAck to a node."""
+    return f"{_run(run_id)}/ack/{check_node_name(node)}"
 
 
 def run_start(run_id: str) -> str:
@@ -191,7 +222,7 @@ def everything(run_id: str) -> str:
 
 
 def every_loop(run_id: str, kind: str) -> str:
-    """``ncs/<run>/loop/*/<kind>`` for kind in measurement, reply, state."""
+    """``ncs/<run>/loop/*/<kind>`` for kind in advance, measurement, reply, state."""
     if kind not in _LOOP_KINDS:
         raise ConfigError(f"loop key kind {kind!r} is not one of {', '.join(_LOOP_KINDS)}")
     return f"{_run(run_id)}/loop/*/{kind}"
@@ -227,8 +258,8 @@ def parse(key: str) -> tuple[str, str, str | None]:
             and _valid_node(node := "/".join(rest[2:]))
         ):
             return run_id, "batch", node
-        if rest[0] in ("node", "alive") and _valid_node(node := "/".join(rest[1:])):
-            return run_id, "node_status" if rest[0] == "node" else "liveliness", node
+        if rest[0] in _NODE_KEYS and _valid_node(node := "/".join(rest[1:])):
+            return run_id, _NODE_KEYS[rest[0]], node
     raise ProtocolError(f"{key!r} is not an ncs key expression")
 
 
@@ -250,6 +281,8 @@ __all__ = [
     "BATCH_KINDS",
     "KIND_SCHEMA",
     "ROOT",
+    "ack",
+    "advance",
     "apply",
     "batch",
     "batch_kind_of",
@@ -261,12 +294,14 @@ __all__ = [
     "every_liveliness",
     "every_loop",
     "every_node",
+    "every_record",
     "everything",
     "liveliness",
     "measurement",
     "new_run_id",
     "node_status",
     "parse",
+    "record",
     "reply",
     "run_start",
     "run_stop",

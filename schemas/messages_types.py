@@ -225,7 +225,7 @@ class ControllerReply(_rules.ControllerReplyRules):
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Apply:
-    """The channel delivers these sequences to their plants at tick t."""
+    """The channel delivers these sequences to their plants at tick t. Recordings made before the per-loop protocol (Advance) hold one per tick; no node sends it any more."""
 
     schema_name: ClassVar[str] = "ncs.v1.Apply"
 
@@ -311,6 +311,8 @@ class NodeStatus(_rules.NodeStatusRules):
     protocol_errors: int = 0
     detail: str = ""
     pid: int = 0
+    # the scheduler's RUNNING heartbeat: every loop has applied the ticks before this one
+    tick: int = 0
 
     def __post_init__(self) -> None:
         if type(self.state) is not NodeState:
@@ -360,6 +362,85 @@ class Batch:
     def __post_init__(self) -> None:
         if type(self.entries) is not tuple:
             object.__setattr__(self, "entries", tuple(self.entries))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Delivery(_rules.DeliveryRules):
+    """A sequence the channel delivers to a plant at tick t."""
+
+    schema_name: ClassVar[str] = "ncs.v1.Delivery"
+
+    t: int = 0
+    sequence: ControlSequence | None = None
+
+    def __post_init__(self) -> None:
+        self._check()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Advance(_rules.AdvanceRules):
+    """Scheduler -> the plant of one loop: apply the ticks t_apply .. t-1 (each with the sequences delivered at it), then tick t begins; if granted, measure x(t) and send it to the controller. The first Advance of a loop has t_apply = 0; the last has t = the run's ticks and granted = false. t_apply is always the t of the loop's previous Advance."""
+
+    schema_name: ClassVar[str] = "ncs.v1.Advance"
+
+    loop: int = 0
+    t_apply: int = 0
+    t: int = 0
+    granted: bool = False
+    # ordered by t; every t in [t_apply, t)
+    deliveries: tuple[Delivery, ...] = ()
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        if type(self.deliveries) is not tuple:
+            object.__setattr__(self, "deliveries", tuple(self.deliveries))
+        self._check()
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Record:
+    """One message a node sent or logged, for the recording: its key, its encoded bytes, when."""
+
+    schema_name: ClassVar[str] = "ncs.v1.Record"
+
+    key: str = ""
+    payload: bytes = b""
+    # when the node sent (or logged) it
+    log_time_ns: int = 0
+    # the message's own stamp_ns, log_time_ns if it has none
+    publish_time_ns: int = 0
+
+    def __post_init__(self) -> None:
+        pass
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RecordBatch:
+    """Node -> recorder: the next records of one node. A node numbers its batches 0, 1, 2, ... (seq), so that the recorder sees a lost batch at once."""
+
+    schema_name: ClassVar[str] = "ncs.v1.RecordBatch"
+
+    node: str = ""
+    seq: int = 0
+    records: tuple[Record, ...] = ()
+
+    def __post_init__(self) -> None:
+        if type(self.records) is not tuple:
+            object.__setattr__(self, "records", tuple(self.records))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RecordAck:
+    """Recorder -> node: the recorder holds every message that the node's final NodeStatus counts (complete), or it says what is missing (detail). A node keeps its session open until it has its ack, or until a stated bound expires."""
+
+    schema_name: ClassVar[str] = "ncs.v1.RecordAck"
+
+    node: str = ""
+    complete: bool = False
+    detail: str = ""
+
+    def __post_init__(self) -> None:
+        pass
 
 
 # --------------------------------------------------------------------------- converters
@@ -626,6 +707,7 @@ def _to_NodeStatus(m: NodeStatus) -> Any:
         protocol_errors=m.protocol_errors,
         detail=m.detail,
         pid=m.pid,
+        tick=m.tick,
     )
 
 
@@ -639,6 +721,7 @@ def _from_NodeStatus(p: Any) -> NodeStatus:
         protocol_errors=p.protocol_errors,
         detail=p.detail,
         pid=p.pid,
+        tick=p.tick,
     )
 
 
@@ -706,6 +789,119 @@ def _unknown_Batch(p: Any) -> bool:
     return bool(len(_UnknownFieldSet(p))) or any(_unknown_BatchEntry(e) for e in p.entries)
 
 
+def _to_Delivery(m: Delivery) -> Any:
+    return _pb.Delivery(
+        t=m.t,
+        sequence=None if m.sequence is None else _to_ControlSequence(m.sequence),
+    )
+
+
+def _from_Delivery(p: Any) -> Delivery:
+    return Delivery(
+        t=p.t,
+        sequence=_from_ControlSequence(p.sequence) if p.HasField("sequence") else None,
+    )
+
+
+def _unknown_Delivery(p: Any) -> bool:
+    """Whether ``p`` or a message inside it holds fields unknown to the schema."""
+    return bool(len(_UnknownFieldSet(p))) or (
+        p.HasField("sequence") and _unknown_ControlSequence(p.sequence)
+    )
+
+
+def _to_Advance(m: Advance) -> Any:
+    return _pb.Advance(
+        loop=m.loop,
+        t_apply=m.t_apply,
+        t=m.t,
+        granted=m.granted,
+        deliveries=[_to_Delivery(e) for e in m.deliveries],
+        stamp_ns=m.stamp_ns,
+    )
+
+
+def _from_Advance(p: Any) -> Advance:
+    return Advance(
+        loop=p.loop,
+        t_apply=p.t_apply,
+        t=p.t,
+        granted=p.granted,
+        deliveries=tuple(_from_Delivery(e) for e in p.deliveries),
+        stamp_ns=p.stamp_ns,
+    )
+
+
+def _unknown_Advance(p: Any) -> bool:
+    """Whether ``p`` or a message inside it holds fields unknown to the schema."""
+    return bool(len(_UnknownFieldSet(p))) or any(_unknown_Delivery(e) for e in p.deliveries)
+
+
+def _to_Record(m: Record) -> Any:
+    return _pb.Record(
+        key=m.key,
+        payload=m.payload,
+        log_time_ns=m.log_time_ns,
+        publish_time_ns=m.publish_time_ns,
+    )
+
+
+def _from_Record(p: Any) -> Record:
+    return Record(
+        key=p.key,
+        payload=p.payload,
+        log_time_ns=p.log_time_ns,
+        publish_time_ns=p.publish_time_ns,
+    )
+
+
+def _unknown_Record(p: Any) -> bool:
+    """Whether ``p`` or a message inside it holds fields unknown to the schema."""
+    return bool(len(_UnknownFieldSet(p)))
+
+
+def _to_RecordBatch(m: RecordBatch) -> Any:
+    return _pb.RecordBatch(
+        node=m.node,
+        seq=m.seq,
+        records=[_to_Record(e) for e in m.records],
+    )
+
+
+def _from_RecordBatch(p: Any) -> RecordBatch:
+    return RecordBatch(
+        node=p.node,
+        seq=p.seq,
+        records=tuple(_from_Record(e) for e in p.records),
+    )
+
+
+def _unknown_RecordBatch(p: Any) -> bool:
+    """Whether ``p`` or a message inside it holds fields unknown to the schema."""
+    return bool(len(_UnknownFieldSet(p))) or any(_unknown_Record(e) for e in p.records)
+
+
+def _to_RecordAck(m: RecordAck) -> Any:
+    return _pb.RecordAck(
+        node=m.node,
+        complete=m.complete,
+        detail=m.detail,
+    )
+
+
+def _from_RecordAck(p: Any) -> RecordAck:
+    return RecordAck(
+        node=p.node,
+        complete=p.complete,
+        detail=p.detail,
+    )
+
+
+def _unknown_RecordAck(p: Any) -> bool:
+    """Whether ``p`` or a message inside it holds fields unknown to the schema."""
+    return bool(len(_UnknownFieldSet(p)))
+
+
 ENUMS: tuple[type[enum.IntEnum], ...] = (
     SolveStatus,
     ReplyKind,
@@ -727,6 +923,11 @@ MESSAGE_TYPES: dict[str, type] = {
     RunStop.schema_name: RunStop,
     BatchEntry.schema_name: BatchEntry,
     Batch.schema_name: Batch,
+    Delivery.schema_name: Delivery,
+    Advance.schema_name: Advance,
+    Record.schema_name: Record,
+    RecordBatch.schema_name: RecordBatch,
+    RecordAck.schema_name: RecordAck,
 }
 PB_CLASSES: dict[type, Any] = {
     RunStart: _pb.RunStart,
@@ -742,6 +943,11 @@ PB_CLASSES: dict[type, Any] = {
     RunStop: _pb.RunStop,
     BatchEntry: _pb.BatchEntry,
     Batch: _pb.Batch,
+    Delivery: _pb.Delivery,
+    Advance: _pb.Advance,
+    Record: _pb.Record,
+    RecordBatch: _pb.RecordBatch,
+    RecordAck: _pb.RecordAck,
 }
 TO_PB: dict[type, Any] = {
     RunStart: _to_RunStart,
@@ -757,6 +963,11 @@ TO_PB: dict[type, Any] = {
     RunStop: _to_RunStop,
     BatchEntry: _to_BatchEntry,
     Batch: _to_Batch,
+    Delivery: _to_Delivery,
+    Advance: _to_Advance,
+    Record: _to_Record,
+    RecordBatch: _to_RecordBatch,
+    RecordAck: _to_RecordAck,
 }
 FROM_PB: dict[type, Any] = {
     RunStart: _from_RunStart,
@@ -772,6 +983,11 @@ FROM_PB: dict[type, Any] = {
     RunStop: _from_RunStop,
     BatchEntry: _from_BatchEntry,
     Batch: _from_Batch,
+    Delivery: _from_Delivery,
+    Advance: _from_Advance,
+    Record: _from_Record,
+    RecordBatch: _from_RecordBatch,
+    RecordAck: _from_RecordAck,
 }
 UNKNOWN: dict[type, Any] = {
     RunStart: _unknown_RunStart,
@@ -787,4 +1003,9 @@ UNKNOWN: dict[type, Any] = {
     RunStop: _unknown_RunStop,
     BatchEntry: _unknown_BatchEntry,
     Batch: _unknown_Batch,
+    Delivery: _unknown_Delivery,
+    Advance: _unknown_Advance,
+    Record: _unknown_Record,
+    RecordBatch: _unknown_RecordBatch,
+    RecordAck: _unknown_RecordAck,
 }

@@ -123,3 +123,31 @@ class RunStopRules:
 
     def _check(self: Any) -> None:
         _choice("reason", self.reason, STOP_REASONS)
+
+
+class DeliveryRules:
+    __slots__ = ()
+
+    def _check(self: Any) -> None:
+        if self.sequence is None:
+            raise ValueError("a delivery carries no sequence")
+
+
+class AdvanceRules:
+    __slots__ = ()
+
+    def _check(self: Any) -> None:
+        _loop(self.loop)
+        if not 0 <= self.t_apply <= self.t:
+            raise ValueError(f"ticks t_apply={self.t_apply}, t={self.t} are not 0 <= t_apply <= t")
+        last = self.t_apply
+        for d in self.deliveries:
+            if not last <= d.t < self.t:
+                raise ValueError(
+                    f"a delivery at t={d.t} is outside [{self.t_apply}, {self.t}) or out of order"
+                )
+            last = d.t
+            if d.sequence.loop != self.loop:
+                raise ValueError(
+                    f"an advance of loop {self.loop} delivers to loop {d.sequence.loop}"
+                )

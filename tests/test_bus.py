@@ -29,6 +29,7 @@ from schemas.messages import (
     InputSource,
     NodeState,
     NodeStatus,
+    PlantState,
     ReplyKind,
     RunStop,
 )
@@ -154,8 +155,8 @@ delay_ticks = 2
     delays = {(e.loop, e.t): e.delay_ticks for e in events if e.kind == ChannelEventKind.DELAY}
     stale = [e for e in events if e.kind == ChannelEventKind.STALE_SEQUENCE]
     assert drops and delays and stale  # the seed gives all three kinds
-    applies = [m for _, m in messages(rep.out, "/channel/apply")]
-    delivered = {(d.loop, d.t_sent): a.t for a in applies for d in a.deliveries}
+    advances = [m for _, m in messages(rep.out, "/advance")]
+    delivered = {(d.sequence.loop, d.sequence.t_sent): d.t for a in advances for d in a.deliveries}
     for key in drops:
         assert key not in delivered  # a dropped sequence never reaches the plant
     for (loop, t), d in delays.items():
@@ -433,8 +434,10 @@ def test_a_killed_launcher_leaves_no_orphans_and_a_final_recording(tmp_path):
 
 
 def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path):
-    """At 10 kHz no controller keeps up: it answers the newest measurement waiting and logs
-    the older ones as SKIPPED_MEASUREMENT, never both for one tick, and nothing is lost."""
+    """At 10 kHz a controller whose solves take milliseconds (Algorithm 3, N = 60) cannot
+    keep up, however slow the machine makes the scheduler: it answers the newest measurement
+    waiting and logs the older ones as SKIPPED_MEASUREMENT, never both for one tick, and
+    nothing is lost."""
     # the plant of scenarios/soak.toml: open-loop stable, so the missed ticks' fallbacks
     # never make it diverge (from a non-finite state the controller answers at once and
     # would keep up after all)
@@ -443,7 +446,7 @@ def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path)
         '[run]\nticks = 2000\nseed = 3\n[channel]\nschedule = "all"\n'
         f'[models.chain]\nkind = "linear"\nA = {chain}\nB = [[0.0], [0.0], [1.0]]\n'
     )
-    path = scenario_file(tmp_path, head, [{"name": "fast", "alg": 2, "M": 3}])
+    path = scenario_file(tmp_path, head, [{"name": "fast", "alg": 3, "M": 3, "N": 60}])
     path.write_text(path.read_text().replace('model = "reference"', 'model = "chain"'))
     rep = run(path, tmp_path / "fast.mcap", mode="realtime", tick_period=0.0001)
     states = [m for _, m in messages(rep.out, "/loop/fast/state")]
@@ -474,7 +477,8 @@ def test_a_reply_that_does_not_come_within_a_second_is_a_miss_then_and_only_once
         f'[run]\nticks = {horizon + 4000}\nseed = 3\n[channel]\nschedule = "all"\n'
         f'[models.chain]\nkind = "linear"\nA = {chain}\nB = [[0.0], [0.0], [1.0]]\n'
     )
-    path = scenario_file(tmp_path, head, [{"name": "fast", "alg": 2, "M": 3}])
+    # a controller that cannot keep up (milliseconds per solve, see the test above)
+    path = scenario_file(tmp_path, head, [{"name": "fast", "alg": 3, "M": 3, "N": 60}])
     path.write_text(path.read_text().replace('model = "reference"', 'model = "chain"'))
     rep = run(path, tmp_path / "giveup.mcap", mode="realtime", tick_period=period)
     events = [m for _, m in messages(rep.out, "/channel/event")]
@@ -492,30 +496,32 @@ def test_a_reply_that_does_not_come_within_a_second_is_a_miss_then_and_only_once
 
 
 def test_a_plant_applies_the_ticks_a_runstop_overtook(tmp_path):
-    """A RunStop can reach a plant before the last Apply (another key, maybe another route:
+    """A RunStop can reach a plant before the last Advance (another key, maybe another route:
     seen once as 3 of 360 states missing from an export while the count check passed). The
     plant applies every tick the run did first. Here the test's own session stands in for
-    the other nodes and sends the RunStop before the last Apply on purpose."""
+    the other nodes (the scheduler and the recorder: it answers the plant's final status
+    with a RecordAck) and sends the RunStop before the last Advance on purpose."""
     from bus.node import READY_PREFIX, run_nodes
-    from schemas.messages import Apply, PlantState, RunStop, Tick, decode, encode
+    from schemas.messages import Advance, RecordAck, RecordBatch, RunStop, decode, encode
 
     path = scenario_file(
         tmp_path, '[run]\nticks = 3\n[channel]\nschedule = "all"\n', [{"name": "a"}]
     )
     scenario, run_id, port = sc.load(path), keys.new_run_id(), free_port()
-    states: list[PlantState] = []
-    finals: list[NodeStatus] = []
+    records: list = []
     with open_session(NetConfig(listen=(f"tcp/127.0.0.1:{port}",))) as s:
-        subs = [
-            s.declare_subscriber(
-                keys.state(run_id, "a"),
-                lambda smp: states.append(decode(PlantState, smp.payload.to_bytes())),
-            ),
-            s.declare_subscriber(
-                keys.node_status(run_id, "plant/a"),
-                lambda smp: finals.append(decode(NodeStatus, smp.payload.to_bytes())),
-            ),
-        ]
+
+        def on_records(smp) -> None:
+            batch = decode(RecordBatch, smp.payload.to_bytes())
+            records.extend(batch.records)
+            for r in batch.records:
+                if r.key == keys.node_status(run_id, "plant/a"):
+                    st = decode(NodeStatus, r.payload)
+                    if st.state == NodeState.DONE:
+                        ack = RecordAck(node="plant/a", complete=True)
+                        s.put(keys.ack(run_id, "plant/a"), encode(ack))
+
+        subs = [s.declare_subscriber(keys.record(run_id, "plant/a"), on_records)]
         others = sorted(run_nodes(scenario) - {"plant/a"})
         tokens = [
             s.liveliness().declare_token(keys.liveliness(run_id, p + n))
@@ -535,30 +541,29 @@ def test_a_plant_applies_the_ticks_a_runstop_overtook(tmp_path):
                 time.sleep(0.05)
             time.sleep(0.2)  # the plant's subscriptions travel with its token; be generous
             now = time.time_ns()
-            for msg in (
-                Tick(t=0, stamp_ns=now, granted=(0,)),
-                Apply(t=0, stamp_ns=now),
-                Tick(t=1, stamp_ns=now, granted=(0,)),
-                Apply(t=1, stamp_ns=now),
-                Tick(t=2, stamp_ns=now, granted=(0,)),
-                RunStop(stamp_ns=now, ticks_done=3, reason="completed", detail=""),
-            ):
-                key = {Tick: keys.tick, Apply: keys.apply, RunStop: keys.run_stop}[type(msg)]
-                s.put(key(run_id), encode(msg))
-            time.sleep(0.3)  # the RunStop is in; the last Apply comes late
-            assert proc.poll() is None, "the plant stopped before the last Apply"
-            s.put(keys.apply(run_id), encode(Apply(t=2, stamp_ns=time.time_ns())))
+            k_adv = keys.advance(run_id, "a")
+            for t_apply, t in ((0, 0), (0, 1), (1, 2)):
+                adv = Advance(loop=0, t_apply=t_apply, t=t, granted=True, stamp_ns=now)
+                s.put(k_adv, encode(adv))
+            stop = RunStop(stamp_ns=now, ticks_done=3, reason="completed", detail="")
+            s.put(keys.run_stop(run_id), encode(stop))
+            time.sleep(0.3)  # the RunStop is in; the last Advance comes late
+            assert proc.poll() is None, "the plant stopped before the last Advance"
+            last = Advance(loop=0, t_apply=2, t=3, granted=False, stamp_ns=time.time_ns())
+            s.put(k_adv, encode(last))
             out, _ = proc.communicate(timeout=20)
         finally:
             if proc.poll() is None:
                 proc.kill()
         assert proc.returncode == 0, out
-        time.sleep(0.2)
         for x in (*subs, *tokens):
             x.undeclare()
+    k_state = keys.state(run_id, "a")
+    states = [decode(PlantState, r.payload) for r in records if r.key == k_state]
     assert [st.t for st in states] == [0, 1, 2]
+    finals = [decode(NodeStatus, r.payload) for r in records if r.key.endswith("/node/plant/a")]
     done = [f for f in finals if f.state == NodeState.DONE]
-    assert done and done[-1].published[keys.state(run_id, "a")] == 3
+    assert done and done[-1].published[k_state] == 3
 
 
 def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_path):
@@ -626,7 +631,7 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
     assert not [t for t in counts if "/batch/" in t and not t.endswith("/_invalid")]
     assert counts.get(k_smuggle + "/_invalid", 0) >= 1
     assert counts.get(k_garbage + "/_invalid", 0) >= 2
-    assert seen and max(seen) == 3  # the three loops' states of a tick went as one put
+    assert seen and max(seen) == 3  # the three loops' first advances went as one put
     finals = [
         m
         for _, m in messages(rep.out)

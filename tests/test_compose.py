@@ -44,14 +44,7 @@ RUN_ID = "compose"
 ROUTER_ENDPOINT = "tcp/router:7447"
 WAIT_CONFIG = "config/zenoh/client-wait.json5"
 
-# ``python -m <module>`` -> the module whose ``main(argv)`` that runs
-MAINS = {
-    "scheduler": "scheduler.node",
-    "plant_node": "plant_node.node",
-    "controller_node": "controller_node.node",
-    "ncs.recorder": "ncs.recorder",
-    "bus.router": "bus.router",
-}
+MAINS = launch_plan.MAIN_OF  # ``python -m <module>`` -> the module whose main(argv) runs
 ROLE_OF_MODULE = {
     "scheduler": "scheduler",
     "plant_node": "plant",

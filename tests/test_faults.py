@@ -2,17 +2,19 @@
 
 Each case runs ``ncs run scenarios/round-robin.toml`` as a subprocess (the launcher and its
 eight processes) in client mode through an ``ncs router`` of this test, with a fixed run id,
-so that an observer session of the test sees the ticks and every node's ``NodeStatus`` (with
-its pid) and can hurt the run from outside:
+so that an observer session of the test sees the scheduler's heartbeat (the tick every loop
+has reached) and every node's ``NodeStatus`` (with its pid) and can hurt the run from outside:
 
 * ``kill -9`` of a plant, a controller, the scheduler or the recorder mid-run, in lockstep
   and in real time (``--tick-period 0.02``);
 * a flood of garbage bytes on the run's keys from a separate session;
 * SIGINT and SIGTERM to the launcher.
 
-In every case the launcher exits within :data:`END_BOUND_S` of the fault with a message that
-names it, and the MCAP opens; it holds every tick the observer saw before the fault and the
-recorder's count check passed (only a ``kill -9`` of the recorder may leave it truncated).
+In every case the launcher exits within :data:`END_BOUND_S` of the fault (a bound for a hang,
+not a timing: the times are in bench/README.md, ``python -m bench faults``) with a message
+that names it, and the MCAP opens; it holds every tick the observer saw before the fault, and
+every node that was not killed left on its own, its final status recorded and its messages
+all there (only a ``kill -9`` of the recorder may leave the file truncated).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from schemas import keys
 from schemas.messages import (
     ChannelEvent,
     ChannelEventKind,
+    NodeState,
     NodeStatus,
     RunStop,
     Tick,
@@ -63,7 +66,8 @@ def router():
 
 @dataclass
 class Observer:
-    """A session of the test on the run's keys: ticks seen, pids of the nodes."""
+    """A session of the test on the run's keys: the ticks the scheduler's heartbeat reported,
+    pids of the nodes."""
 
     session: object
     run_id: str
@@ -71,18 +75,13 @@ class Observer:
     pids: dict[str, int] = field(default_factory=dict)
     cond: threading.Condition = field(default_factory=threading.Condition)
 
-    def on_tick(self, sample) -> None:
-        with contextlib.suppress(Exception):
-            t = decode(Tick, sample.payload.to_bytes()).t
-            with self.cond:
-                self.ticks.append(t)
-                self.cond.notify_all()
-
     def on_status(self, sample) -> None:
         with contextlib.suppress(Exception):
             st = decode(NodeStatus, sample.payload.to_bytes())
             with self.cond:
                 self.pids[st.node] = st.pid
+                if st.node == "scheduler" and st.state == NodeState.RUNNING:
+                    self.ticks.append(st.tick)
                 self.cond.notify_all()
 
     def wait(self, pred, timeout: float, what: str) -> None:
@@ -123,8 +122,8 @@ class Run:
 
 
 def _is_ours(pid: int, run_id: str) -> bool:
-    try:
-        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    try:  # arguments NUL-separated, or one title (setproctitle: a forked node's command line)
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").split()
     except OSError:
         return False
     return run_id.encode() in cmdline
@@ -146,10 +145,7 @@ def a_run(router: RouterProcess, tmp_path: Path, *, run_id: str, mode: str):
     out = tmp_path / f"{run_id}.mcap"
     with open_session(NetConfig(connect=(router.endpoint,), listen=(), mode="client")) as s:
         obs = Observer(s, run_id)
-        subs = [
-            s.declare_subscriber(keys.tick(run_id), obs.on_tick),
-            s.declare_subscriber(keys.every_node(run_id), obs.on_status),
-        ]
+        subs = [s.declare_subscriber(keys.every_node(run_id), obs.on_status)]
         argv = [
             sys.executable,
             "-m",
@@ -206,7 +202,9 @@ def wait_for_fault_point(run: Run, mode: str, need: str | None = None) -> int:
     return run.obs.last_tick()
 
 
-def check_recording(run: Run, *, seen_up_to: int, truncated_ok: bool = False) -> dict:
+def check_recording(
+    run: Run, *, seen_up_to: int, truncated_ok: bool = False, killed: str | None = None
+) -> dict:
     assert run.out.exists(), f"no recording {run.out}"
     rec = open_recording(run.out)  # raises if it is not MCAP at all
     if not truncated_ok:
@@ -221,7 +219,12 @@ def check_recording(run: Run, *, seen_up_to: int, truncated_ok: bool = False) ->
     missing = sorted(set(range(seen_up_to + 1)) - ticks)
     assert not missing, f"ticks seen on the bus before the fault but not recorded: {missing[:10]}"
     meta = rec.metadata()["recorder"]
-    assert meta["count_check"] == "ok", meta
+    assert meta["missing"] == "", meta  # nothing of any node that reported is short
+    if killed is None:
+        assert meta["count_check"] == "ok", meta
+    else:  # the killed node's own count is lost with it: the recording says so
+        assert meta["count_check"] == "incomplete", meta
+        assert meta["nodes_without_final_status"] == killed, meta
     return {"rec": rec, "ticks": ticks, "meta": meta}
 
 
@@ -244,21 +247,26 @@ def test_kill_9_of_a_node_ends_the_run_with_its_name(router, tmp_path, node, mod
     assert re.search(
         rf"process {re.escape(node)} failed \(exit killed by signal SIGKILL\)", run.stderr
     ), run.stderr[-2000:]
-    got = check_recording(run, seen_up_to=t_fault, truncated_ok=node == "recorder")
+    got = check_recording(run, seen_up_to=t_fault, truncated_ok=node == "recorder", killed=node)
     assert took < END_BOUND_S
     if node != "recorder":
-        # the recording names the dead node too: the scheduler's RunStop says it vanished
-        # (when the scheduler saw it before the launcher stopped the run), and the recorder
-        # lists it among the nodes that sent no final status
+        # every other node left on its own, its final status recorded (not killed by the
+        # launcher), and the RunStop names the dead node when the scheduler saw it go
+        finals = {
+            st.node: st
+            for _tp, _s, _ns, d in got["rec"].iter(log_time_order=False)
+            if _tp.startswith(f"ncs/{run_id}/node/")
+            for st in [decode(NodeStatus, d)]
+            if st.state in (NodeState.DONE, NodeState.FAILED)
+        }
+        others = set(run.obs.pids) - {node}
+        assert others <= set(finals), sorted(others - set(finals))
         stops = [
             decode(RunStop, d).detail
             for _tp, _s, _ns, d in got["rec"].iter([keys.run_stop(run_id)], log_time_order=False)
         ]
-        without_final = got["meta"]["nodes_without_final_status"].split(",")
-        assert node in without_final or any(f"node {node} disappeared" in d for d in stops), (
-            without_final,
-            stops,
-        )
+        if node != "scheduler":
+            assert stops and f"node {node} vanished" in stops[0], stops
 
 
 # ----------------------------------------------------------------------------- garbage
@@ -268,15 +276,15 @@ def test_garbage_flood_on_the_run_keys_is_rejected_and_recorded(router, tmp_path
     """Garbage on every kind of key while a lockstep run goes on: it still equals simulate."""
     run_id = "garbage"
     targets = [
-        keys.tick(run_id),
-        keys.apply(run_id),
-        keys.channel_event(run_id),
+        keys.advance(run_id, "loop-a"),
         keys.measurement(run_id, "loop-a"),
         keys.reply(run_id, "loop-b"),
-        keys.state(run_id, "loop-c"),
-        keys.node_status(run_id, "plant/loop-a"),
-        keys.run_start(run_id),
         keys.run_stop(run_id),
+        keys.record(run_id, "plant/loop-a"),
+        keys.ack(run_id, "plant/loop-c"),
+        keys.batch(run_id, "advance", "scheduler"),
+        keys.batch(run_id, "reply", "controller/loop-b"),
+        keys.node_status(run_id, "plant/loop-a"),
         f"ncs/{run_id}/no/such/key",
     ]
     stop = threading.Event()
@@ -294,7 +302,7 @@ def test_garbage_flood_on_the_run_keys_is_rejected_and_recorded(router, tmp_path
                     sent[0] += 1
                 time.sleep(0.001)
 
-        run.obs.wait(lambda: bool(run.obs.ticks), START_TIMEOUT_S, "the first tick")
+        run.obs.wait(lambda: bool(run.obs.ticks), START_TIMEOUT_S, "the first heartbeat")
         t = threading.Thread(target=flood, daemon=True)
         t.start()
         run.obs.wait(lambda: max(run.obs.ticks) >= 60, START_TIMEOUT_S, "tick 60")
@@ -401,7 +409,7 @@ def test_sigterm_to_the_launcher_stops_the_run_and_finalises(router, tmp_path, m
     check_recording(run, seen_up_to=t_fault)
 
 
-# ------------------------------------------------------------------ a recorder behind at the end
+# ------------------------------------------------------------------ a node ending late
 
 
 def _child(name: str, code: str):
@@ -411,29 +419,48 @@ def _child(name: str, code: str):
     return Child(name=name, argv=[], proc=proc)
 
 
-@pytest.mark.parametrize("writes", [True, False])
-def test_launcher_waits_for_a_recorder_that_is_still_writing(tmp_path, monkeypatch, writes):
-    """After the scheduler ends, a recorder still catching up (its file growing) is waited
-    for past the idle limit; one whose file stopped growing is stopped after it. Real child
-    processes stand in for the scheduler and the recorder; the limit is cut to 1 s."""
+@pytest.mark.parametrize("finishes", [True, False])
+def test_after_the_run_a_node_that_does_not_finish_is_stopped(tmp_path, monkeypatch, finishes):
+    """After the scheduler ends, the others get END_S to finish on their own (the recorder
+    writing what it received); one that does not is stopped and named. Real child processes
+    stand in for the scheduler and the recorder; the limit is cut to 1 s."""
     from ncs.launch import launcher
 
-    monkeypatch.setattr(launcher, "RECORDER_IDLE_S", 1.0)
-    out = tmp_path / "run.mcap"
-    out.write_bytes(b"")
-    body = "f.write(b'x' * 100); f.flush(); " if writes else ""
+    monkeypatch.setattr(launcher, "END_S", 1.0)
     rec = _child(
-        "recorder",
-        f"import time\nwith open({str(out)!r}, 'ab') as f:\n"
-        f"    for _ in range(12):\n        {body}time.sleep(0.25)",
-    )  # about 3 s, three times the idle limit
+        "recorder", "import time; time.sleep(0.5)" if finishes else "import time; time.sleep(60)"
+    )
     kids = [_child("scheduler", "pass"), rec]
-    t0 = time.monotonic()
-    rc, message = launcher._supervise(kids, timeout_s=60, out=out)
-    took = time.monotonic() - t0
-    if writes:
-        assert (rc, message) == (0, "") and took >= 2.5
-        assert out.stat().st_size == 1200
+    rc, message = launcher._supervise(kids, timeout_s=60, out=tmp_path / "x.mcap")
+    if finishes:
+        assert (rc, message) == (0, "")
     else:
-        assert rc == 1 and "recorder did not finish" in message and took < 2.9
+        assert rc == 1 and "recorder did not finish within 1 s" in message
         assert rec.proc.returncode is not None  # stopped, not left running
+
+
+def test_sigint_ends_a_node_that_waits_for_the_others(tmp_path) -> None:
+    """A plant alone waits for the run's other nodes (the join barrier); SIGINT ends it at
+    once with exit 130, whatever it waits for."""
+    port = free_port()
+    with open_session(NetConfig(listen=(f"tcp/127.0.0.1:{port}",))) as s:
+        obs = Observer(s, "lonely")
+        sub = s.declare_subscriber(keys.every_node("lonely"), obs.on_status)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "plant_node", "--scenario", str(SCENARIO),
+             "--run-id", "lonely", "--loops", "loop-a", "--connect", f"tcp/127.0.0.1:{port}"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )  # fmt: skip
+        try:
+            # it is up (its liveliness token is out) and waiting for the others
+            token = keys.liveliness("lonely", "plant/loop-a")
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while not list(s.liveliness().get(token, timeout=1.0)):
+                assert time.monotonic() < deadline and proc.poll() is None, "plant not up"
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=END_BOUND_S)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            sub.undeclare()
+    assert proc.returncode == 130, out

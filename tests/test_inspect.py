@@ -261,7 +261,8 @@ def test_text_summary(sim_run, capsys):
     assert cli.main(["inspect", str(sim_run)]) == 0
     out = capsys.readouterr().out
     assert "Run id:" in out and "sim (in-process)" in out
-    assert "Topics: 23" in out and "ncs/sim/loop/alg2-perturbed/state" in out
+    # tick, event, run start and stop, and per loop advance, measurement, reply, state
+    assert "Topics: 28" in out and "ncs/sim/loop/alg2-perturbed/state" in out
     assert "Loop alg2-perturbed (index 3): algorithm 2, M 6" in out
     assert "infeasible" in out and "solver time p50" in out
     assert "WARNING" not in out

@@ -73,6 +73,28 @@ def controller_replies(draw: st.DrawFn) -> m.ControllerReply:
     )
 
 
+@st.composite
+def advances(draw: st.DrawFn) -> m.Advance:
+    loop = draw(NAT32)
+    t_apply = draw(st.integers(0, 2**40))
+    t = t_apply + draw(st.integers(0, 50))
+    ticks = sorted(draw(st.lists(st.integers(t_apply, max(t_apply, t - 1)), max_size=3)))
+    if t == t_apply:
+        ticks = []
+    return m.Advance(
+        loop=loop,
+        t_apply=t_apply,
+        t=t,
+        granted=draw(st.booleans()),
+        deliveries=tuple(m.Delivery(t=d, sequence=draw(control_sequences(loop))) for d in ticks),
+        stamp_ns=draw(I64),
+    )
+
+
+RECORDS = st.builds(
+    m.Record, key=TEXT, payload=st.binary(max_size=40), log_time_ns=I64, publish_time_ns=I64
+)
+
 STRATEGIES: dict[type, st.SearchStrategy] = {
     m.RunStart: st.builds(
         m.RunStart,
@@ -136,6 +158,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         protocol_errors=U64,
         detail=TEXT,
         pid=I32,
+        tick=I64,
     ),
     m.RunStop: st.builds(
         m.RunStop,
@@ -151,13 +174,20 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
             st.builds(m.BatchEntry, key=TEXT, payload=st.binary(max_size=40)), max_size=4
         ).map(tuple),
     ),
+    m.Delivery: st.builds(m.Delivery, t=NAT64, sequence=control_sequences()),
+    m.Advance: advances(),
+    m.Record: RECORDS,
+    m.RecordBatch: st.builds(
+        m.RecordBatch, node=TEXT, seq=U64, records=st.lists(RECORDS, max_size=4).map(tuple)
+    ),
+    m.RecordAck: st.builds(m.RecordAck, node=TEXT, complete=st.booleans(), detail=TEXT),
 }
 ANY_MESSAGE = st.one_of(*STRATEGIES.values())
 
 
 def test_every_message_type_has_a_strategy() -> None:
     assert set(STRATEGIES) == set(m.MESSAGE_TYPES.values())
-    assert len(m.MESSAGE_TYPES) == 13
+    assert len(m.MESSAGE_TYPES) == 18
     for name, cls in m.MESSAGE_TYPES.items():
         assert cls.schema_name == name == f"ncs.v1.{cls.__name__}"
 
@@ -333,6 +363,9 @@ def test_key_layout() -> None:
     assert keys.everything(r) == f"ncs/{r}/**"
     assert keys.every_loop(r, "state") == f"ncs/{r}/loop/*/state"
     assert keys.batch(r, "state", "plant/group-0-1") == f"ncs/{r}/batch/state/plant/group-0-1"
+    assert keys.advance(r, "alg1") == f"ncs/{r}/loop/alg1/advance"
+    assert keys.record(r, "plant/alg1") == f"ncs/{r}/record/plant/alg1"
+    assert keys.ack(r, "plant/alg1") == f"ncs/{r}/ack/plant/alg1"
     assert keys.every_batch(r, "reply") == f"ncs/{r}/batch/reply/**"
     assert keys.batch_kind_of(keys.channel_event(r)) == "event"
     assert keys.batch_kind_of(keys.tick(r)) is None
@@ -354,6 +387,9 @@ def test_parse_inverts_every_builder(run: str, loop: str, node: str) -> None:
         keys.run_start(run): ("run_start", None),
         keys.run_stop(run): ("run_stop", None),
         keys.batch(run, "measurement", node): ("batch", node),
+        keys.advance(run, loop): ("advance", loop),
+        keys.record(run, node): ("record", node),
+        keys.ack(run, node): ("ack", node),
     }
     assert {kind for kind, _ in built.values()} == set(keys.KIND_SCHEMA)
     for key, (kind, name) in built.items():
@@ -374,6 +410,8 @@ def test_schema_table() -> None:
         m.ControlSequence,
         m.SolverStats,
         m.BatchEntry,
+        m.Delivery,
+        m.Record,
     }
 
 

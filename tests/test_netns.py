@@ -49,7 +49,7 @@ from ncs.launch.router import RouterProcess
 from ncs.recording.reader import open_recording
 from schemas import keys
 from schemas import scenario as sc
-from schemas.messages import ChannelEvent, ChannelEventKind, ControllerReply, Tick, decode
+from schemas.messages import ChannelEvent, ChannelEventKind, Tick, decode
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "round-robin.toml"
@@ -447,14 +447,17 @@ def test_realtime_with_delay_and_loss_records_deadline_misses(lab: Lab, tmp_path
         for i in tk.granted:
             grants[i].add(tk.t)
     assert len(grants[loop]) == 20  # round robin over 3 loops, 60 ticks
-    # the link really delays: every reply of the impaired loop reaches the recorder (through
-    # the router, on other links) at least 30 ms after its tick
+    # the link really delays: the replies of the impaired loop reach the scheduler (through
+    # the router, on other links) late, by at least the link's 30 ms less the 10 ms deadline
+    # (a recording's log times are when a node sent a message: the delay shows where it
+    # arrives, in the scheduler's deadline misses and their lateness)
     names = [lp.name for lp in sc.load(SCENARIO).loops]
-    delays_ms = [
-        (ns - stamp[decode(ControllerReply, d).t]) / 1e6
-        for _t, _s, ns, d in rec.iter([keys.reply(run_id, names[loop])])
+    late_ms = [
+        e.lateness_ns / 1e6
+        for e in events
+        if e.kind == ChannelEventKind.DEADLINE_MISS and e.loop == loop and e.lateness_ns > 0
     ]
-    assert len(delays_ms) >= 18 and min(delays_ms) >= 29.0, delays_ms
+    assert len(late_ms) >= 15 and min(late_ms) >= 15.0, late_ms
     # and the scheduler records it: grants whose reply missed its deadline (10 ms after the
     # tick), by loop. The reply of the impaired loop needs >= 30 ms: ideally every grant of
     # it is missed. On a loaded machine the scheduler itself runs late, and a reply already
@@ -468,7 +471,7 @@ def test_realtime_with_delay_and_loss_records_deadline_misses(lab: Lab, tmp_path
     counts = {i: len(missed[i] & grants[i]) for i in range(len(names))}
     summary = (
         f"{IMPAIRED} ({how}): reply deadline missed on {counts[loop]} of its 20 "
-        f"grants; by loop {counts}; reply delay min {min(delays_ms):.1f} ms"
+        f"grants; by loop {counts}; lateness min {min(late_ms):.1f} ms"
     )
     assert counts[loop] >= 1, summary
     assert counts[loop] >= max(counts.values()), summary

@@ -51,6 +51,17 @@ def register(sub) -> None:
     )
     p.add_argument("--no-progress", action="store_true")
     p.add_argument(
+        "--keep-logs",
+        action="store_true",
+        help="keep the node logs of a run that succeeded (a failed run keeps them always)",
+    )
+    p.add_argument(
+        "--max-lead",
+        type=int,
+        metavar="TICKS",
+        help="lockstep: how far a loop may run ahead of the slowest (default 64)",
+    )
+    p.add_argument(
         "--rerun",
         nargs="?",
         const="spawn",
@@ -89,6 +100,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             zenoh_config=args.zenoh_config,
             timeout_s=args.timeout,
             show_progress=not args.no_progress,
+            keep_logs=args.keep_logs,
+            max_lead=args.max_lead,
             rerun=args.rerun,
             hub_mode=args.hub,
         )

@@ -1,44 +1,52 @@
 """Running a scenario as separate processes over Zenoh, recorded to MCAP (``ncs run``).
 
-The launcher validates the scenario (nothing starts on an error), opens the
-hub session every process connects to (peer mode on ``127.0.0.1`` with a
-free port and multicast scouting off, unless ``--connect`` names a router),
-then starts the recorder, one plant and one controller process per loop
-(``--group``: one process for all plants, one for all controllers) and the
-scheduler, each in its own process group. The scheduler waits until every
-node is alive (Zenoh liveliness) before tick 0.
+The launcher validates the scenario (nothing starts on an error), opens the hub session
+every process connects to (peer mode on ``127.0.0.1`` with a free port and multicast
+scouting off, unless ``--connect`` names a router), then starts the recorder, one plant and
+one controller process per loop (``--group``: one process for all plants, one for all
+controllers) and the scheduler, from a forkserver that has imported the node modules once
+(:mod:`ncs.launch.forkserver`), each in its own process group with its output in a log file
+of the run's log directory. The scheduler waits until every node is alive (Zenoh liveliness)
+before tick 0; the launcher follows the run from the scheduler's heartbeat
+(``NodeStatus.tick``), not from every tick.
 
-It never hangs: every wait has a timeout with a message. On Ctrl-C it asks
-the scheduler to stop (SIGINT), which ends the run through the normal path,
-so every node reports its counters and the recorder finalises the MCAP. A
-child that dies stops everything; the exit is non-zero and names the process
-and the tail of its stderr.
+It never hangs: every wait has a bound with a message. On Ctrl-C (or SIGTERM) it asks the
+scheduler to stop (SIGINT), which ends the run through the normal path, so every node
+reports its counters and the recorder finalises the MCAP. A node that dies ends the run:
+the scheduler sees its liveliness token go and stops the run, the others report and leave
+on their own (:data:`LEAVE_S`), and the exit is 1, naming the node that died first (one
+killed by a signal before one that merely reported it) with the tail of its log. The log
+directory is removed after a run that succeeded, unless ``keep_logs``; otherwise its path
+is in the message.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus.net import NetConfig, free_port, open_session
+from ncs.launch.forkserver import NodeProcess
 from ncs.launch.plan import Child, plan
 from ncs.progress import progress
 from schemas import keys
 from schemas import scenario as sc
-from schemas.errors import ConfigError
-from schemas.messages import Tick, decode
+from schemas.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, ConfigError
+from schemas.messages import NodeState, NodeStatus, RunStart, RunStop, decode
 
 log = logging.getLogger(__name__)
 
-STOP_GRACE_S = 10.0
-RECORDER_IDLE_S = STOP_GRACE_S + 5  # after the run: the recorder's file may not grow this long
-RECORDER_DRAIN_MAX_S = 300.0
+STOP_GRACE_S = 10.0  # after SIGINT: this long to finish, then SIGKILL
+LEAVE_S = 2.5  # after a node died: the others' time to report and leave on their own
+END_S = 30.0  # after the scheduler ended: the others' time to finish (recorder included)
 
 
 @dataclass
@@ -51,6 +59,59 @@ class RunReport:
     startup_s: float
     children: dict[str, int] = field(default_factory=dict)
     message: str = ""
+    logdir: Path | None = None  # kept: the run failed, or keep_logs
+
+
+class _Watch:
+    """What the launcher hears of the run: RunStart, the scheduler's heartbeat, RunStop."""
+
+    def __init__(self, session, run_id: str, total: int, show_progress: bool) -> None:
+        self.started_at = 0.0
+        self.stopped_at = 0.0
+        self.tick = 0
+        self.stop: RunStop | None = None
+        self.bar = progress(total, "ncs run", disabled=not show_progress)
+        self.lock = threading.Lock()
+        self._subs = [
+            session.declare_subscriber(keys.run_start(run_id), self._on_start),
+            session.declare_subscriber(keys.node_status(run_id, "scheduler"), self._on_status),
+            session.declare_subscriber(keys.run_stop(run_id), self._on_stop),
+        ]
+
+    def _on_start(self, sample) -> None:
+        try:
+            decode(RunStart, sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001 - garbage is the recorder's business
+            return
+        self.started_at = self.started_at or time.monotonic()
+
+    def _on_status(self, sample) -> None:
+        try:
+            st = decode(NodeStatus, sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001
+            return
+        if st.state == NodeState.RUNNING and st.tick > self.tick:
+            self._set(st.tick)
+
+    def _on_stop(self, sample) -> None:
+        try:
+            stop = decode(RunStop, sample.payload.to_bytes())
+        except Exception:  # noqa: BLE001
+            return
+        self.stop, self.stopped_at = stop, time.monotonic()
+        self._set(stop.ticks_done)
+
+    def _set(self, tick: int) -> None:
+        with self.lock:
+            self.tick = max(self.tick, tick)
+            if self.bar is not None:
+                self.bar.set(self.tick)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def launch(
@@ -70,6 +131,8 @@ def launch(
     port: int | None = None,
     hub_mode: str | None = None,
     rerun: str | None = None,
+    keep_logs: bool = False,
+    max_lead: int | None = None,
 ) -> RunReport:
     """Run ``scenario`` as processes; ``port``: the hub's port on 127.0.0.1 (default: free)."""
     run_id = keys.check_run_id(run_id or keys.new_run_id())
@@ -78,6 +141,7 @@ def launch(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     hub_mode = hub_mode or "peer"
+    t_start = time.monotonic()
     session, node_net = _open_hub(connect, port, zenoh_config, hub_mode)
     logdir = Path(tempfile.mkdtemp(prefix=f"ncs-{run_id}-"))
     scenario = _on_disk(scenario, logdir)
@@ -92,65 +156,55 @@ def launch(
         group=group,
         zenoh_config=zenoh_config,
         rerun=rerun,
+        max_lead=max_lead,
     )
-    t_start = time.monotonic()
-    ticks_seen = [-1]
-    first_tick = [0.0]
-    bar = progress(ticks, "ncs run", disabled=not show_progress)
-
-    def on_tick(sample) -> None:
-        try:
-            t = decode(Tick, sample.payload.to_bytes()).t
-        except Exception:  # noqa: BLE001 - a garbled tick is the recorder's business
-            return
-        if ticks_seen[0] < 0:
-            first_tick[0] = time.monotonic()
-        ticks_seen[0] = max(ticks_seen[0], t)
-        if bar is not None:
-            bar.set(t + 1)
-
-    child_env = dict(os.environ, **(env or {}))
-    child_env.setdefault("PYTHONUNBUFFERED", "1")
-    rc, message = 0, ""
+    child_env = dict(env or {}, NCS_PARENT_PID=str(os.getpid()))
+    rc, message = EXIT_OK, ""
     with session:
-        sub = session.declare_subscriber(keys.tick(run_id), on_tick)
+        watch = _Watch(session, run_id, ticks, show_progress)
         try:
             for k in kids:
                 k.err_path = logdir / (k.name.replace("/", "_") + ".log")
-                with open(k.err_path, "wb") as err:
-                    k.proc = subprocess.Popen(
-                        [*k.argv, "--exit-with-parent"],  # no orphans if we are killed
-                        stdout=err,
-                        stderr=subprocess.STDOUT,
-                        stdin=subprocess.DEVNULL,
-                        env=child_env,
-                        start_new_session=True,
-                    )
+                module, argv = k.module_argv()
+                k.proc = NodeProcess(
+                    module,
+                    [*argv, "--exit-with-parent"],  # no orphans if we are killed
+                    log_path=k.err_path,
+                    env=child_env,
+                    title=[*k.argv, "--exit-with-parent"],
+                )
                 k.started_ns = time.monotonic_ns()
             rc, message = _supervise(kids, timeout_s=timeout_s, out=out)
         except KeyboardInterrupt as exc:
             why = str(exc) or "Ctrl-C"
-            rc, message = 130, f"interrupted ({why}): run stopped, recording finalised"
+            rc, message = EXIT_INTERRUPTED, f"interrupted ({why}): run stopped, recording finalised"
             _stop_all(kids, first=("scheduler",))
         finally:
             _stop_all(kids)
-            sub.undeclare()
-            if bar is not None:
-                bar.close()
+            watch.close()
     wall = time.monotonic() - t_start
-    startup = (first_tick[0] - t_start) if first_tick[0] else wall
+    startup = (watch.started_at - t_start) if watch.started_at else wall
+    ticking = (watch.stopped_at or time.monotonic()) - watch.started_at if watch.started_at else 0
     codes = {k.name: (k.proc.returncode if k.proc else -1) for k in kids}
-    if rc == 0 and not out.exists():
-        rc, message = 1, f"recorder wrote no file {out}"
+    if rc == EXIT_OK and not out.exists():
+        rc, message = EXIT_FAILED, f"recorder wrote no file {out}"
+    kept = None
+    if rc == EXIT_OK and not keep_logs:
+        shutil.rmtree(logdir, ignore_errors=True)
+    else:
+        kept = logdir
+        if rc != EXIT_OK:
+            message += f"\nnode logs: {logdir}"
     return RunReport(
         out=out,
         run_id=run_id,
         returncode=rc,
-        ticks_seen=ticks_seen[0] + 1,
-        wall_s=wall - startup if first_tick[0] else wall,
+        ticks_seen=watch.tick,
+        wall_s=ticking if watch.started_at else wall,
         startup_s=startup,
         children=codes,
         message=message,
+        logdir=kept,
     )
 
 
@@ -193,66 +247,63 @@ def _open_hub(
     raise AssertionError("unreachable")
 
 
-def _size(path: Path | None) -> int:
-    try:
-        return path.stat().st_size if path is not None else -1
-    except OSError:
-        return -1
+def _blame(kids: list[Child], failed: dict[str, float]) -> str:
+    """The process to name for a failed run: one killed by a signal (or crashed) before one
+    that merely reported the loss, then the earliest seen to end."""
+    by_name = {k.name: k for k in kids}
+
+    def rank(name: str) -> tuple[int, float]:
+        rc = by_name[name].proc.returncode
+        return (0 if rc is not None and rc < 0 else 1 if rc not in (0, 1) else 2, failed[name])
+
+    return min(failed, key=rank)
 
 
 def _supervise(kids: list[Child], *, timeout_s: float, out: Path | None = None) -> tuple[int, str]:
-    """Wait for the scheduler and recorder to end; a child failing ends the run.
-
-    After the scheduler has ended, the recorder may still be recording what it is behind
-    on (an overloaded real-time run): it is given RECORDER_IDLE_S without its file growing,
-    and RECORDER_DRAIN_MAX_S in all, before it is stopped."""
+    """Wait for every child to end. When one fails, the others get LEAVE_S to report and
+    leave on their own (the scheduler stops the run when a node vanishes), then they are
+    stopped; when the scheduler has ended, the others get END_S to finish."""
     deadline = time.monotonic() + timeout_s
     by_name = {k.name: k for k in kids}
-    sched, rec = by_name["scheduler"].proc, by_name["recorder"].proc
-    drain_until = idle_since = None
-    size = -1
+    sched = by_name["scheduler"].proc
+    failed: dict[str, float] = {}  # name -> when its failure was first seen
+    ended_at: float | None = None
     while True:
-        codes = {k.name: k.proc.poll() for k in kids}  # one snapshot, before we stop anyone
-        failed = [n for n, c in codes.items() if c not in (None, 0)]
+        now = time.monotonic()
+        for k in kids:
+            rc = k.proc.poll()
+            if rc not in (None, 0) and k.name not in failed:
+                failed[k.name] = now
+        running = [k for k in kids if k.proc.poll() is None]
         if failed:
-            # blame a node that died on its own (killed, crashed) before the scheduler or the
-            # recorder that merely reported it
-            nodes = [n for n in failed if n not in ("scheduler", "recorder")]
-            who = (nodes or failed)[0]
-            if who == "recorder" and "scheduler" in failed:
-                who = "scheduler"
+            first = min(failed.values())
+            if running and now - first < LEAVE_S:
+                time.sleep(0.02)
+                continue
             _stop_all(kids, first=("scheduler",))
+            who = _blame(kids, failed)
             tail = by_name[who].tail()
             if who != "scheduler":
                 tail += "\n--- scheduler ---\n" + by_name["scheduler"].tail(5)
-            return 1, (
+            return EXIT_FAILED, (
                 f"process {who} failed (exit {_code(by_name[who])}); the run was "
                 f"stopped. Last lines of its output:\n{tail}"
             )
-        if codes["scheduler"] == 0 and codes["recorder"] == 0:
-            return 0, ""
-        if codes["scheduler"] == 0:
-            now = time.monotonic()
-            if drain_until is None:
-                drain_until, idle_since, size = now + RECORDER_DRAIN_MAX_S, now, _size(out)
-            try:
-                rec.wait(timeout=0.5)
-            except subprocess.TimeoutExpired:
-                if (grown := _size(out)) != size:
-                    size, idle_since = grown, now
-                if now - idle_since > RECORDER_IDLE_S or now > drain_until:
-                    _stop_all(kids)
-                    return 1, "recorder did not finish after the run ended:\n" + by_name[
-                        "recorder"
-                    ].tail()
-            continue
-        if time.monotonic() > deadline:
+        if not running:
+            return EXIT_OK, ""
+        if sched.poll() == 0:
+            ended_at = ended_at or now
+            if now - ended_at > END_S:
+                names = ", ".join(k.name for k in running)
+                _stop_all(kids)
+                return EXIT_FAILED, (
+                    f"{names} did not finish within {END_S:.0f} s after the run ended:\n"
+                    + by_name[running[0].name].tail()
+                )
+        if now > deadline:
             _stop_all(kids, first=("scheduler",))
-            return 1, f"run did not end within {timeout_s:.0f} s; stopped"
-        try:
-            sched.wait(timeout=0.02)
-        except subprocess.TimeoutExpired:
-            pass
+            return EXIT_FAILED, f"run did not end within {timeout_s:.0f} s; stopped"
+        time.sleep(0.02)
 
 
 def _code(k: Child) -> str:

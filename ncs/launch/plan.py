@@ -3,22 +3,36 @@ hand on other hosts (``docker-compose.yml`` is checked against it)."""
 
 from __future__ import annotations
 
-import subprocess
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from bus.net import NetConfig
 from schemas import scenario as sc
+
+# ``python -m <module>`` -> the module whose ``main(argv)`` that runs
+MAIN_OF = {
+    "scheduler": "scheduler.node",
+    "plant_node": "plant_node.node",
+    "controller_node": "controller_node.node",
+    "ncs.recorder": "ncs.recorder",
+    "bus.router": "bus.router",
+}
 
 
 @dataclass
 class Child:
     name: str
     argv: list[str]
-    proc: subprocess.Popen | None = None
+    proc: Any = None  # a NodeProcess of the launcher, or a subprocess.Popen
     err_path: Path | None = None
     started_ns: int = 0
+
+    def module_argv(self) -> tuple[str, list[str]]:
+        """``python -m MODULE ARGV...`` as ``(the module with main(argv), ARGV)``."""
+        i = self.argv.index("-m")
+        return MAIN_OF.get(self.argv[i + 1], self.argv[i + 1]), self.argv[i + 2 :]
 
     def tail(self, lines: int = 15) -> str:
         if self.err_path is None or not self.err_path.exists():
@@ -63,6 +77,7 @@ def plan(
     group: bool,
     zenoh_config: str | None = None,
     rerun: str | None = None,
+    max_lead: int | None = None,
 ) -> list[Child]:
     """The processes of a run, in start order (recorder first, scheduler last)."""
     path = scenario.path
@@ -80,5 +95,7 @@ def plan(
     sched = ["--ticks", str(ticks), "--clock", mode]
     if tick_period:
         sched += ["--tick-period", str(tick_period)]
+    if max_lead is not None:
+        sched += ["--max-lead", str(max_lead)]
     kids.append(Child("scheduler", _node_argv("scheduler", extra=sched, **common)))
     return kids

@@ -1,0 +1,96 @@
+"""Starting a run's node processes without paying the imports once per process.
+
+A ``multiprocessing`` forkserver is a fresh interpreter that imports the node modules (and
+with them CasADi, NumPy, protobuf and Zenoh) once, before any Zenoh session exists, and
+then forks one child per node; each child opens its own session after the fork (Zenoh's
+runtime is not fork-safe once a session is open, and none is open in the server). A child
+runs exactly what ``python -m <module> <argv>`` runs (the module's ``main(argv)``), in a
+process group of its own, with its output in a log file, so a node started by hand on
+another host behaves identically.
+
+:class:`NodeProcess` gives such a child the interface the launcher uses for a
+``subprocess.Popen`` (``pid``, ``poll``, ``wait``, ``returncode``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import multiprocessing
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+PRELOAD = [
+    "bus.main",
+    "bus.node",
+    "plant_node.node",
+    "controller_node.node",
+    "scheduler.node",
+    "ncs.recorder",
+]
+_CONTEXT = None
+
+
+def context():
+    """The forkserver context, its server started with the node modules preloaded."""
+    global _CONTEXT
+    if _CONTEXT is None:
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(PRELOAD)
+        _CONTEXT = ctx
+    return _CONTEXT
+
+
+def _child(module: str, argv: list[str], log_path: str, env: dict[str, str], title: str) -> None:
+    """Runs in the forked child: its own process group, output to the log, the node's main,
+    and the command line of a hand start as its title (``ps``, ``pgrep -f`` see the node)."""
+    import setproctitle
+
+    setproctitle.setproctitle(title)
+    os.setsid()
+    fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.dup2(fd, 2)
+    os.close(fd)
+    sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115 - the process's own
+    sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
+    os.environ.update(env)
+    sys.argv = [module, *argv]
+    main = importlib.import_module(module).main
+    sys.exit(main(argv))
+
+
+class NodeProcess:
+    """A node process from the forkserver, with ``subprocess.Popen``'s interface."""
+
+    def __init__(
+        self,
+        module: str,
+        argv: list[str],
+        *,
+        log_path: Path,
+        env: dict[str, str],
+        title: list[str] | None = None,
+    ):
+        self.args = title or [sys.executable, "-m", module, *argv]
+        self._p = context().Process(
+            target=_child,
+            args=(module, list(argv), str(log_path), env, " ".join(self.args)),
+            daemon=False,
+        )
+        self._p.start()
+        self.pid = self._p.pid
+
+    @property
+    def returncode(self) -> int | None:
+        return self._p.exitcode
+
+    def poll(self) -> int | None:
+        return self._p.exitcode
+
+    def wait(self, timeout: float | None = None) -> int:
+        self._p.join(timeout)
+        if self._p.exitcode is None:
+            raise subprocess.TimeoutExpired(self.args, timeout or 0)
+        return self._p.exitcode

@@ -1,0 +1,165 @@
+"""What a message on a key must be in a given run: the receiver's check before it acts.
+
+:mod:`schemas.messages` decodes bytes into a message of the key's type and checks the rules
+a message has on its own (:mod:`schemas.rules`). That still admits bytes that were never
+meant for this run: an empty payload decodes as a Measurement of loop 0 at tick 0 with no
+state, two stray bytes as a reply. :class:`RunContext` knows the run (its loops, their
+dimensions, the number of ticks) and says, for a message received on a key, whether it is
+one this run can have produced; :func:`decode_for` does both steps and raises
+:class:`~schemas.errors.ProtocolError` naming the key and the problem. A node counts and
+logs such a message as a protocol error, keeps its bytes raw, and never acts on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from schemas import keys
+from schemas import messages as m
+from schemas.errors import ProtocolError
+from schemas.scenario import Scenario
+
+
+@dataclass(frozen=True, slots=True)
+class LoopShape:
+    index: int
+    n: int
+    m: int
+
+
+@dataclass(frozen=True)
+class RunContext:
+    """The facts about a run that a message received in it must agree with."""
+
+    run_id: str
+    ticks: int | None  # None: not known to this node (a plant learns it from the RunStop)
+    loops: dict[str, LoopShape]
+
+    @classmethod
+    def of(cls, scenario: Scenario, *, run_id: str, ticks: int | None) -> RunContext:
+        return cls(
+            run_id=run_id,
+            ticks=ticks,
+            loops={lp.name: LoopShape(lp.index, lp.n, lp.m) for lp in scenario.loops},
+        )
+
+    def problem(self, kind: str, name: str | None, msg: Any) -> str | None:
+        """What is wrong with ``msg`` received on a key of ``kind`` (and loop or node
+        ``name``), or None when it is a message this run can have."""
+        check = _CHECKS.get(kind)
+        return None if check is None else check(self, name, msg)
+
+    # -- helpers
+
+    def _loop(self, name: str | None, loop: int) -> tuple[LoopShape | None, str | None]:
+        shape = self.loops.get(name or "")
+        if shape is None:
+            return None, f"loop {name!r} is not a loop of this run"
+        if loop != shape.index:
+            return None, f"loop index {loop} on the key of loop {name!r} (index {shape.index})"
+        return shape, None
+
+    def _tick(self, what: str, t: int, *, end: bool = False) -> str | None:
+        if self.ticks is None:
+            return f"{what} {t} is negative" if t < 0 else None
+        hi = self.ticks if end else self.ticks - 1
+        if not 0 <= t <= hi:
+            return f"{what} {t} is outside the run's ticks 0..{hi}"
+        return None
+
+    def _sequence(self, shape: LoopShape, seq: m.ControlSequence) -> str | None:
+        if seq.m != shape.m:
+            return f"a sequence of input dimension {seq.m}, the loop has {shape.m}"
+        if seq.steps < 1:
+            return "a sequence without a step"
+        return None
+
+
+def _measurement(ctx: RunContext, name: str | None, msg: m.Measurement) -> str | None:
+    shape, bad = ctx._loop(name, msg.loop)
+    if shape is None:
+        return bad
+    if len(msg.x) != shape.n:
+        return f"a state of {len(msg.x)} components, the loop has {shape.n}"
+    return ctx._tick("tick", msg.t)
+
+
+def _reply(ctx: RunContext, name: str | None, msg: m.ControllerReply) -> str | None:
+    shape, bad = ctx._loop(name, msg.loop)
+    if shape is None:
+        return bad
+    if (bad := ctx._tick("tick", msg.t)) is not None:
+        return bad
+    seq = msg.sequence
+    if seq is not None:
+        if seq.t_sent != msg.t:
+            return f"a reply to t={msg.t} carries a sequence computed at t={seq.t_sent}"
+        return ctx._sequence(shape, seq)
+    return None
+
+
+def _advance(ctx: RunContext, name: str | None, msg: m.Advance) -> str | None:
+    shape, bad = ctx._loop(name, msg.loop)
+    if shape is None:
+        return bad
+    if (bad := ctx._tick("tick", msg.t, end=True)) is not None:
+        return bad
+    if msg.granted and ctx.ticks is not None and msg.t >= ctx.ticks:
+        return f"a grant at t={msg.t}, after the run's last tick"
+    for d in msg.deliveries:
+        if (bad := ctx._sequence(shape, d.sequence)) is not None:
+            return bad
+    return None
+
+
+def _run_start(ctx: RunContext, _name: str | None, msg: m.RunStart) -> str | None:
+    if msg.run_id != ctx.run_id:
+        return f"a RunStart of run {msg.run_id!r}"
+    return None
+
+
+def _run_stop(ctx: RunContext, _name: str | None, msg: m.RunStop) -> str | None:
+    return ctx._tick("ticks_done", msg.ticks_done, end=True)
+
+
+def _node_status(ctx: RunContext, name: str | None, msg: m.NodeStatus) -> str | None:
+    if msg.node != name:
+        return f"the status of node {msg.node!r} on the key of node {name!r}"
+    return None
+
+
+def _named_node(ctx: RunContext, name: str | None, msg: Any) -> str | None:
+    if msg.node != name:
+        return f"a {type(msg).__name__} of node {msg.node!r} on the key of node {name!r}"
+    return None
+
+
+_CHECKS = {
+    "measurement": _measurement,
+    "reply": _reply,
+    "advance": _advance,
+    "run_start": _run_start,
+    "run_stop": _run_stop,
+    "node_status": _node_status,
+    "record": _named_node,
+    "ack": _named_node,
+}
+
+
+def decode_for(ctx: RunContext, key: str, data: bytes, schema: type | None = None) -> Any:
+    """The message ``data`` on ``key`` in the run ``ctx``: decoded (as ``schema``, by default
+    the key's type) and checked; ProtocolError naming the key and the problem otherwise."""
+    try:
+        run_id, kind, name = keys.parse(key)
+    except ProtocolError as exc:
+        raise ProtocolError(f"{key}: {exc}") from None
+    if run_id != ctx.run_id:
+        raise ProtocolError(f"{key} is not a key of run {ctx.run_id}")
+    cls = schema or keys.KIND_SCHEMA.get(kind)
+    if cls is None:
+        raise ProtocolError(f"{key} carries no messages")
+    msg = m.decode(cls, data)
+    if (problem := ctx.problem(kind, name, msg)) is not None:
+        raise ProtocolError(f"{key}: {cls.schema_name}: {problem}")
+    return msg
