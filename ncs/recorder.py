@@ -157,11 +157,12 @@ def live_logger(scenario: sc.Scenario, run_id: str, target: str):
     import rerun as rr
 
     from ncs.viz.live import LiveLogger
-    from ncs.viz.rerun import APPLICATION_ID, viewer_executable
+    from ncs.viz.rerun import APPLICATION_ID
+    from ncs.viz.viewer import spawn_viewer
 
     stream = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
     if target == "spawn":
-        rr.spawn(executable_path=viewer_executable(), recording=stream)
+        stream.set_sinks(rr.GrpcSink(spawn_viewer()))
     elif target.endswith(".rrd"):
         stream.set_sinks(rr.FileSink(target))
     else:

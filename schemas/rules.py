@@ -140,6 +140,8 @@ class AdvanceRules:
         _loop(self.loop)
         if not 0 <= self.t_apply <= self.t:
             raise ValueError(f"ticks t_apply={self.t_apply}, t={self.t} are not 0 <= t_apply <= t")
+        if self.t == self.t_apply and not self.granted:
+            raise ValueError(f"an advance that neither applies a tick nor grants t={self.t}")
         last = self.t_apply
         for d in self.deliveries:
             if not last <= d.t < self.t:

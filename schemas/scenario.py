@@ -41,6 +41,7 @@ import numpy as np
 from schemas import expr as _expr
 from schemas.errors import ConfigError
 
+MAX_TICKS = 10**9  # a run of more ticks (11 days at 1 kHz) is taken for a typo
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 REFERENCE_A = ((1.0, 1.0, 0.0), (0.0, 1.0, 1.0), (0.0, 0.0, 1.5))
@@ -208,6 +209,12 @@ def load(path: str | Path) -> Scenario:
         raise ConfigError(
             f"cannot read scenario file: {exc.strerror or exc}", source=str(p)
         ) from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"not UTF-8 text (byte {exc.start} is {exc.object[exc.start : exc.start + 1]!r}): a "
+            "scenario file is TOML, which is UTF-8",
+            source=str(p),
+        ) from None
     return loads(text, source=str(p))
 
 
@@ -299,12 +306,17 @@ class _Validator:
             return None
         return value
 
-    def integer(self, value: Any, key: str, *, lo: int | None = None) -> int | None:
+    def integer(
+        self, value: Any, key: str, *, lo: int | None = None, hi: int | None = None
+    ) -> int | None:
         if isinstance(value, bool) or not isinstance(value, int):
             self.bad(key, f"expected an integer, got {_kind(value)}")
             return None
         if lo is not None and value < lo:
             self.bad(key, f"expected an integer >= {lo}, got {value}")
+            return None
+        if hi is not None and value > hi:
+            self.bad(key, f"expected an integer <= {hi}, got {value}")
             return None
         return value
 
@@ -422,7 +434,7 @@ class _Validator:
             return None
         self.unknown(t, _RUN_KEYS, "run.")
         d = RunSpec()
-        ticks = self.integer(t.get("ticks", d.ticks), "run.ticks", lo=1)
+        ticks = self.integer(t.get("ticks", d.ticks), "run.ticks", lo=1, hi=MAX_TICKS)
         seed = self.integer(t.get("seed", d.seed), "run.seed", lo=0)
         mode = self.choice(t.get("mode", d.mode), "run.mode", ("lockstep", "realtime"))
         period = self.number(t.get("tick_period_s", d.tick_period_s), "run.tick_period_s")
@@ -488,6 +500,8 @@ class _Validator:
             fn = t.get("function")
             if not isinstance(fn, str) or not re.match(r"^[\w.]+:\w+$", fn):
                 self.bad(f"{where}.function", f"expected 'package.module:function', got {fn!r}")
+            elif (missing := _missing_module(fn.partition(":")[0])) is not None:
+                self.bad(f"{where}.function", f"cannot load {fn!r}: {missing}")
             n = self.integer(t.get("n"), f"{where}.n", lo=1)
             m = self.integer(t.get("m"), f"{where}.m", lo=1)
             if isinstance(fn, str) and n and m and not self.problems_for(where):
@@ -757,6 +771,17 @@ class _Validator:
                     f"its sequences cover {horizon}: its buffer will run out (fallback "
                     f"{lp.underrun!r})"
                 )
+
+
+def _missing_module(name: str) -> str | None:
+    """Why the module ``name`` cannot be imported (without importing it), or None."""
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec(name)
+    except (ImportError, ValueError) as exc:  # a parent package is missing or broken
+        return str(exc)
+    return None if found is not None else f"no module named {name!r}"
 
 
 def _state_input_vars(n: int, m: int) -> set[str]:

@@ -434,23 +434,23 @@ def test_a_killed_launcher_leaves_no_orphans_and_a_final_recording(tmp_path):
 
 
 def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path):
-    """At 10 kHz a controller whose solves take milliseconds (Algorithm 3, N = 60) cannot
-    keep up, however slow the machine makes the scheduler: it answers the newest measurement
-    waiting and logs the older ones as SKIPPED_MEASUREMENT, never both for one tick, and
-    nothing is lost."""
+    """At 10 kHz a controller whose solves take milliseconds (Algorithm 3, N = 60: ~10 ms
+    here) cannot keep up: it answers the newest measurement waiting and logs the older ones
+    as SKIPPED_MEASUREMENT, never both for one tick, and nothing is lost. The run lasts
+    0.8 s, many solves, so that the controller meets a backlog before the RunStop."""
     # the plant of scenarios/soak.toml: open-loop stable, so the missed ticks' fallbacks
     # never make it diverge (from a non-finite state the controller answers at once and
     # would keep up after all)
     chain = "[[0.9, 1.0, 0.0], [0.0, 0.9, 1.0], [0.0, 0.0, 0.9]]"
     head = (
-        '[run]\nticks = 2000\nseed = 3\n[channel]\nschedule = "all"\n'
+        '[run]\nticks = 8000\nseed = 3\n[channel]\nschedule = "all"\n'
         f'[models.chain]\nkind = "linear"\nA = {chain}\nB = [[0.0], [0.0], [1.0]]\n'
     )
     path = scenario_file(tmp_path, head, [{"name": "fast", "alg": 3, "M": 3, "N": 60}])
     path.write_text(path.read_text().replace('model = "reference"', 'model = "chain"'))
     rep = run(path, tmp_path / "fast.mcap", mode="realtime", tick_period=0.0001)
     states = [m for _, m in messages(rep.out, "/loop/fast/state")]
-    assert all(np.isfinite(s.x).all() for s in states)
+    assert len(states) == 8000 and all(np.isfinite(s.x).all() for s in states)
     assert open_recording(rep.out).metadata()["recorder"]["count_check"] == "ok"
     events = [m for _, m in messages(rep.out, "/channel/event")]
     skipped = {e.t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT}

@@ -247,3 +247,74 @@ def test_writer_on_a_file_object_leaves_it_open(tmp_path: Path) -> None:
             w.write_message(keys.run_stop(RUN), stop, 5)
         assert not f.closed
     assert [type(x) for x in open_recording(path).iter_decoded()] == [m.RunStop]
+
+
+# --------------------------------------------------------------------------- other writers
+
+
+def _rewrite(src: Path, dst: Path, *, compression, chunked: bool = True) -> None:
+    """``src`` as another MCAP writer would write it: the mcap library's own Writer with
+    another chunk compression, or without chunks."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        w = Writer(g, compression=compression, use_chunking=chunked)
+        w.start(profile="", library="another writer")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(
+                    channel.topic, channel.message_encoding, schemas.get(channel.schema_id, 0)
+                )
+            w.add_message(
+                channels[channel.id], message.log_time, message.data, message.publish_time
+            )
+        f.seek(0)
+        for record in make_reader(f).iter_metadata():
+            w.add_metadata(record.name, record.metadata)
+        w.finish()
+
+
+@pytest.mark.parametrize("variant", ["lz4", "none", "unchunked"])
+def test_every_valid_mcap_reads(tmp_path, variant) -> None:
+    """Chunks compressed with lz4 or not at all, and a file without chunks: inspect, export
+    and view read them as they read our own zstd-chunked files."""
+    import json
+
+    from mcap.writer import CompressionType
+
+    from ncs import cli
+
+    ours = tmp_path / "ours.mcap"
+    rr = Path(__file__).resolve().parents[1] / "scenarios" / "round-robin.toml"
+    assert cli.main(["simulate", str(rr), "--ticks", "30", "--out", str(ours)]) == 0
+    other = tmp_path / f"{variant}.mcap"
+    compression = CompressionType.LZ4 if variant == "lz4" else CompressionType.NONE
+    _rewrite(ours, other, compression=compression, chunked=variant != "unchunked")
+    a, b = (
+        json.loads(_capture(lambda p=p: cli.main(["inspect", str(p), "--json"])))
+        for p in (ours, other)
+    )
+    assert not b["file"]["truncated"] and b["messages"] == a["messages"] > 0
+    assert b["loops"] == a["loops"]
+    exports = [
+        _capture(lambda p=p: cli.main(["export", str(p), "--csv", "-"])) for p in (ours, other)
+    ]
+    assert exports[0] == exports[1] and exports[0].count("\n") == 1 + 30 * 3
+    rrd = tmp_path / f"{variant}.rrd"
+    assert cli.main(["view", str(other), "--save", str(rrd)]) == 0
+    assert rrd.stat().st_size > 1000
+
+
+def _capture(fn) -> str:
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert fn() == 0
+    return buf.getvalue()

@@ -85,7 +85,7 @@ def advances(draw: st.DrawFn) -> m.Advance:
         loop=loop,
         t_apply=t_apply,
         t=t,
-        granted=draw(st.booleans()),
+        granted=draw(st.booleans()) if t > t_apply else True,  # else it would do nothing
         deliveries=tuple(m.Delivery(t=d, sequence=draw(control_sequences(loop))) for d in ticks),
         stamp_ns=draw(I64),
     )

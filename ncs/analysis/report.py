@@ -30,6 +30,13 @@ key                                meaning
 ``invalid_messages``               messages the recorder kept raw on ``<key>/_invalid``
                                    topics (bytes that were not a valid message)
 ``versions``                       package versions (metadata record ``versions``)
+``recording``                      the recorder's proof (metadata record ``recorder``):
+                                   ``{"complete": bool | null, "count_check": "ok" |
+                                   "FAILED" | "incomplete" | null, "missing": [str],
+                                   "nodes_without_final_status": [str], "stop_reason"}``;
+                                   ``missing`` names node, topic, published and recorded
+                                   counts; complete is null for an in-process recording
+                                   (nothing crossed a bus) and a file without the record
 ``topics.<topic>``                 ``{"count", "rate_hz", "schema", "encoding", "first_ns",
                                    "last_ns", "undecodable"}``; rate = count /
                                    wall_duration_s; undecodable = messages whose bytes do not
@@ -229,6 +236,7 @@ def summarize(
             td.count for td in run.topics.values() if td.topic.endswith("/_invalid")
         ),
         "versions": versions,
+        "recording": recording_check(run.metadata),
         "topics": topics,
         "channel": {
             "idle_slots": kinds.get(int(ChannelEventKind.IDLE_SLOT), 0),
@@ -236,6 +244,29 @@ def summarize(
             "events": {k.name: kinds.get(int(k), 0) for k in ChannelEventKind if k},
         },
         "loops": {name: loop_summary(run, lp, window) for name, lp in run.loops.items()},
+    }
+
+
+def recording_check(metadata: dict[str, dict[str, str]]) -> dict[str, Any]:
+    """The ``recording`` object of the report: what the recorder said of its file."""
+    rec = metadata.get("recorder")
+    if rec is None:
+        return {
+            "complete": None,
+            "count_check": None,
+            "missing": [],
+            "nodes_without_final_status": [],
+            "stop_reason": None,
+        }
+    check = rec.get("count_check") or None
+    return {
+        "complete": check == "ok",
+        "count_check": check,
+        "missing": [m for m in rec.get("missing", "").split("; ") if m],
+        "nodes_without_final_status": [
+            n for n in rec.get("nodes_without_final_status", "").split(",") if n
+        ],
+        "stop_reason": rec.get("stop_reason") or None,
     }
 
 

@@ -25,6 +25,18 @@ def _pct(d: dict[str, float | None], unit: str) -> str:
     return f"p50 {d['p50']:.3g} / p95 {d['p95']:.3g} / max {d['max']:.3g} {unit}"
 
 
+def _recording_line(rec: dict[str, Any]) -> str:
+    if rec["complete"] is None:
+        return "no recorder's check (in-process, or an older file)"
+    if rec["complete"]:
+        return "complete: every message every node counted is in the file"
+    parts = [f"INCOMPLETE (count check {rec['count_check']})"]
+    if rec["nodes_without_final_status"]:
+        parts.append("no final status from " + ", ".join(rec["nodes_without_final_status"]))
+    parts += rec["missing"]
+    return "; ".join(parts)
+
+
 def format_text(report: dict[str, Any]) -> str:
     """The human summary of a report from :func:`summarize`."""
     f = report["file"]
@@ -77,6 +89,7 @@ def format_text(report: dict[str, Any]) -> str:
             ),
         ),
         ("Versions", ", ".join(f"{k} {v}" for k, v in sorted(report["versions"].items())) or "-"),
+        ("Recording", _recording_line(report["recording"])),
     ]
     lines += [f"{k + ':':<15} {v}" for k, v in head]
     lines.append("")

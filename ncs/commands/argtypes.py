@@ -24,6 +24,18 @@ def int_at_least(lo: int) -> Callable[[str], int]:
 
 
 positive_int = int_at_least(1)
+
+
+def tick_count(text: str) -> int:
+    """An argparse type: a number of ticks, 1 .. schemas.scenario.MAX_TICKS."""
+    from schemas.scenario import MAX_TICKS
+
+    v = positive_int(text)
+    if v > MAX_TICKS:
+        raise argparse.ArgumentTypeError(f"expected at most {MAX_TICKS} ticks, got {v}")
+    return v
+
+
 nonneg_int = int_at_least(0)
 
 

@@ -12,12 +12,18 @@ from typing import Any
 from ncs.analysis.report import inspect_recording, json_safe
 from ncs.analysis.text import format_text
 from ncs.commands.argtypes import tick_window
+from schemas.errors import EXIT_FAILED, EXIT_OK
 
 # --------------------------------------------------------------------------- command line
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("inspect", help="summarise a recording: topics, channel, loops (--json)")
+    p = sub.add_parser(
+        "inspect",
+        help="summarise a recording: topics, channel, loops (--json)",
+        description="Summarise a recording. Exit 1 if its recorder found it incomplete "
+        "(a node's messages or final status missing: the report says which).",
+    )
     p.add_argument("recording", type=Path, help="MCAP file written by ncs run or ncs simulate")
     p.add_argument(
         "--json",
@@ -42,4 +48,5 @@ def cmd_inspect(args: argparse.Namespace, *, out: Callable[[str], Any] | None = 
         if args.json
         else format_text(report)
     )
-    return 0
+    # a recording its recorder found incomplete is no basis for numbers: say so by the code
+    return EXIT_FAILED if report["recording"]["complete"] is False else EXIT_OK

@@ -9,9 +9,10 @@ import sys
 from pathlib import Path
 
 from bus.net import check_endpoint
+from ncs.commands.argtypes import tick_count
+from ncs.commands.common import load_scenario
 from ncs.launch.launcher import launch
-from schemas import scenario as sc
-from schemas.errors import ConfigError
+from ncs.viz.viewer import has_display, no_display_error
 
 log = logging.getLogger(__name__)
 
@@ -20,7 +21,7 @@ def register(sub) -> None:
     p = sub.add_parser("run", help="run a scenario as separate processes over Zenoh (MCAP)")
     p.add_argument("scenario", type=Path)
     p.add_argument("--out", type=Path, help="MCAP file (default runs/<scenario>.mcap)")
-    p.add_argument("--ticks", type=int, help="number of ticks (default: [run] ticks)")
+    p.add_argument("--ticks", type=tick_count, help="number of ticks (default: [run] ticks)")
     p.add_argument("--mode", choices=("lockstep", "realtime"), help="clock (default: [run] mode)")
     p.add_argument("--tick-period", type=float, metavar="S", help="real time period (s)")
     p.add_argument(
@@ -74,14 +75,18 @@ def register(sub) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    scenario = sc.load(args.scenario)  # errors: exit 2 before any process starts
-    for w in scenario.warnings:
-        log.warning("%s", w)
-    if args.ticks is not None and args.ticks < 1:
-        raise ConfigError(f"--ticks must be >= 1, got {args.ticks}")
+    scenario = load_scenario(args.scenario)  # errors: exit 2 before any process starts
     if args.connect:
         check_endpoint(args.connect)
     out = args.out or Path("runs") / f"{Path(args.scenario).stem}.mcap"
+    rerun = args.rerun
+    if rerun == "spawn" and not has_display():
+        # the run is what matters: record it, and say that it could not be watched live
+        print(
+            f"ncs run: {'the live view is not shown: ' + no_display_error().problems[0]}",
+            file=sys.stderr,
+        )
+        rerun = None
 
     def on_term(signum: int, _frame: object) -> None:  # SIGTERM ends the run like Ctrl-C
         raise KeyboardInterrupt(signal.Signals(signum).name)
@@ -102,15 +107,22 @@ def cmd_run(args: argparse.Namespace) -> int:
             show_progress=not args.no_progress,
             keep_logs=args.keep_logs,
             max_lead=args.max_lead,
-            rerun=args.rerun,
+            rerun=rerun,
             hub_mode=args.hub,
+            on_start=lambda kids, logdir: print(
+                f"ncs run: {len(scenario.loops)} loops, {len(kids)} processes "
+                f"({', '.join(k.name for k in kids)}); logs in {logdir}",
+                file=sys.stderr,
+                flush=True,
+            ),
         )
     finally:
         signal.signal(signal.SIGTERM, previous)
     if rep.returncode == 0:
+        kept = f"; logs kept in {rep.logdir}" if rep.logdir else ""
         print(
             f"ncs run: {rep.ticks_seen} ticks of {len(scenario.loops)} loops in "
-            f"{rep.wall_s:.2f} s (start-up {rep.startup_s:.2f} s), recorded {rep.out}"
+            f"{rep.wall_s:.2f} s (start-up {rep.startup_s:.2f} s), recorded {rep.out}{kept}"
         )
     else:
         print(f"ncs run: {rep.message}", file=sys.stderr)

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ncs.commands.argtypes import positive_int
+from ncs.commands.argtypes import tick_count
 from ncs.commands.common import load_scenario
 from ncs.progress import progress
 from schemas import scenario as sc
@@ -19,7 +19,7 @@ if TYPE_CHECKING:  # CasADi and numpy load when the command runs: `ncs --help` s
 def register(sub) -> None:
     s = sub.add_parser("simulate", help="run a scenario in-process (no bus): the reference")
     s.add_argument("scenario", type=Path, help="scenario TOML file")
-    s.add_argument("--ticks", type=positive_int, help="number of ticks (default: [run] ticks)")
+    s.add_argument("--ticks", type=tick_count, help="number of ticks (default: [run] ticks)")
     s.add_argument("--csv", metavar="PATH", help="write one row per loop and tick ('-' = stdout)")
     s.add_argument(
         "--out",

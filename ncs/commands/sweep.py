@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from ncs.commands.argtypes import nonneg_int, positive_int
+from ncs.commands.argtypes import nonneg_int, positive_int, tick_count
 from ncs.commands.argtypes import ratio as ratio_arg
 from ncs.commands.common import load_scenario
 from ncs.progress import progress
@@ -109,7 +109,7 @@ def register(subparsers) -> None:
         help="output directory (default: runs/sweep-<scenario name>)",
     )
     p.add_argument("--json", action="store_true", help="print a JSON object instead of tables")
-    p.add_argument("--ticks", type=positive_int, help="ticks per run (default: [run] ticks)")
+    p.add_argument("--ticks", type=tick_count, help="ticks per run (default: [run] ticks)")
     p.add_argument("--seed", type=nonneg_int, help="seed of every run (default: [run] seed)")
     p.add_argument(
         "--settle",

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from ncs.viz.rerun import view_recording
+from ncs.viz.viewer import has_display, no_display_error
 from schemas.errors import ConfigError
 
 # --------------------------------------------------------------------------- command line
@@ -32,6 +33,8 @@ def register(sub: Any) -> None:
 def cmd_view(args: argparse.Namespace) -> int:
     if args.save is not None and args.save.suffix != ".rrd":
         raise ConfigError(f"--save {args.save}: the file name must end in .rrd")
+    if args.save is None and args.connect is None and not has_display():
+        raise no_display_error()  # before reading the recording: fail at once
     info = view_recording(args.recording, save=args.save, connect=args.connect)
     rows = sum(info["rows"].values())
     where = (

@@ -30,6 +30,7 @@ import subprocess
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -66,8 +67,9 @@ class _Watch:
     """What the launcher hears of the run: RunStart, the scheduler's heartbeat, RunStop."""
 
     def __init__(self, session, run_id: str, total: int, show_progress: bool) -> None:
-        self.started_at = 0.0
-        self.stopped_at = 0.0
+        self.started_at = 0.0  # when the RunStart reached us (monotonic)
+        self.start_ns = 0  # the stamps of RunStart and RunStop: the ticking time, by the
+        self.stop_ns = 0  # scheduler's clock (ours may hear of them late)
         self.tick = 0
         self.stop: RunStop | None = None
         self.bar = progress(total, "ncs run", disabled=not show_progress)
@@ -80,10 +82,11 @@ class _Watch:
 
     def _on_start(self, sample) -> None:
         try:
-            decode(RunStart, sample.payload.to_bytes())
+            start = decode(RunStart, sample.payload.to_bytes())
         except Exception:  # noqa: BLE001 - garbage is the recorder's business
             return
         self.started_at = self.started_at or time.monotonic()
+        self.start_ns = self.start_ns or start.stamp_ns
 
     def _on_status(self, sample) -> None:
         try:
@@ -98,7 +101,7 @@ class _Watch:
             stop = decode(RunStop, sample.payload.to_bytes())
         except Exception:  # noqa: BLE001
             return
-        self.stop, self.stopped_at = stop, time.monotonic()
+        self.stop, self.stop_ns = stop, stop.stamp_ns
         self._set(stop.ticks_done)
 
     def _set(self, tick: int) -> None:
@@ -133,6 +136,7 @@ def launch(
     rerun: str | None = None,
     keep_logs: bool = False,
     max_lead: int | None = None,
+    on_start: Callable[[list[Child], Path], None] | None = None,
 ) -> RunReport:
     """Run ``scenario`` as processes; ``port``: the hub's port on 127.0.0.1 (default: free)."""
     run_id = keys.check_run_id(run_id or keys.new_run_id())
@@ -159,6 +163,8 @@ def launch(
         max_lead=max_lead,
     )
     child_env = dict(env or {}, NCS_PARENT_PID=str(os.getpid()))
+    if on_start is not None:
+        on_start(kids, logdir)
     rc, message = EXIT_OK, ""
     with session:
         watch = _Watch(session, run_id, ticks, show_progress)
@@ -184,7 +190,7 @@ def launch(
             watch.close()
     wall = time.monotonic() - t_start
     startup = (watch.started_at - t_start) if watch.started_at else wall
-    ticking = (watch.stopped_at or time.monotonic()) - watch.started_at if watch.started_at else 0
+    ticking = (watch.stop_ns - watch.start_ns) / 1e9 if watch.start_ns and watch.stop_ns else 0.0
     codes = {k.name: (k.proc.returncode if k.proc else -1) for k in kids}
     if rc == EXIT_OK and not out.exists():
         rc, message = EXIT_FAILED, f"recorder wrote no file {out}"
@@ -200,7 +206,7 @@ def launch(
         run_id=run_id,
         returncode=rc,
         ticks_seen=watch.tick,
-        wall_s=ticking if watch.started_at else wall,
+        wall_s=ticking if watch.stop_ns else wall,
         startup_s=startup,
         children=codes,
         message=message,

@@ -20,10 +20,11 @@ from collections.abc import Iterable, Iterator, Mapping
 from operator import itemgetter
 from typing import IO, Any
 
+import lz4.frame
 import zstandard
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
-from mcap.reader import SeekingReader
+from mcap.reader import SeekingReader, make_reader
 from mcap.records import Channel, Chunk, ChunkIndex, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.summary import Summary
@@ -35,6 +36,8 @@ from schemas.errors import ProtocolError
 log = logging.getLogger(__name__)
 
 _FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, offset_start, crc
+
+FAST_COMPRESSIONS = frozenset({"zstd", "lz4", ""})  # chunks this module parses itself
 
 RecordedMessage = tuple[str, str, int, bytes]
 """``(topic, schema_name, log_time_ns, data)`` as yielded by :meth:`Recording.iter`."""
@@ -156,7 +159,9 @@ class Recording:
         if start_ns is not None and end_ns is not None and end_ns < start_ns:
             raise ValueError(f"end_ns {end_ns} comes before start_ns {start_ns}")
         if self._summary is not None:
-            return self._iter_indexed(self._summary, wanted, start_ns, end_ns, log_time_order)
+            if {ci.compression for ci in self._summary.chunk_indexes} <= FAST_COMPRESSIONS:
+                return self._iter_indexed(self._summary, wanted, start_ns, end_ns, log_time_order)
+            return self._iter_library(wanted, start_ns, end_ns, log_time_order)
         return self._iter_streaming(wanted, start_ns, end_ns, log_time_order)
 
     def iter_decoded(
@@ -173,6 +178,28 @@ class Recording:
             topics, start_ns, end_ns, log_time_order=log_time_order
         ):
             yield decode(schema_name, data)
+
+    # -- the mcap library's reader (chunk compressions the fast path does not parse)
+
+    def _iter_library(
+        self,
+        wanted: set[str] | None,
+        start_ns: int | None,
+        end_ns: int | None,
+        log_time_order: bool,
+    ) -> Iterator[RecordedMessage]:
+        with open(self.path, "rb") as f:
+            try:
+                for schema, channel, message in make_reader(f).iter_messages(
+                    topics=None if wanted is None else sorted(wanted),
+                    start_time=start_ns,
+                    end_time=end_ns,
+                    log_time_order=log_time_order,
+                ):
+                    name = schema.name if schema is not None else ""
+                    yield channel.topic, name, message.log_time, message.data
+            except Exception as e:  # noqa: BLE001 - as a damaged chunk of the fast path
+                raise ProtocolError(f"{self.path}: {type(e).__name__}: {e}") from None
 
     # -- indexed reading
 
@@ -366,6 +393,8 @@ def _decompress(chunk: Chunk) -> bytes:
         data = zstandard.ZstdDecompressor().decompress(
             chunk.data, max_output_size=chunk.uncompressed_size
         )
+    elif chunk.compression == "lz4":
+        data = lz4.frame.decompress(chunk.data)
     elif chunk.compression == "":
         data = chunk.data
     else:

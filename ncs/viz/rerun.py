@@ -9,8 +9,6 @@ converting is 10^5 messages per second or more. Entity paths and styles:
 
 from __future__ import annotations
 
-import shutil
-import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,6 +28,7 @@ from ncs.viz.style import (
     _series_styles,
     block_bound,
 )
+from ncs.viz.viewer import spawn_viewer
 from schemas import keys
 from schemas import messages as m
 
@@ -183,16 +182,6 @@ def blueprint(paths: Paths, loops: Sequence[str]) -> rrb.Blueprint:
     )
 
 
-def viewer_executable() -> str | None:
-    """The ``rerun`` viewer on PATH, else the one installed beside this Python (a venv that
-    is not activated), else None (Rerun then reports where to get one)."""
-    found = shutil.which("rerun")
-    if found:
-        return found
-    beside = Path(sys.executable).with_name("rerun")
-    return str(beside) if beside.is_file() else None
-
-
 def view_recording(
     path: str | Path,
     *,
@@ -220,7 +209,7 @@ def view_recording(
     if sinks:
         rec.set_sinks(*sinks, default_blueprint=bp)
     elif spawn is not False:
-        rr.spawn(executable_path=viewer_executable(), default_blueprint=bp, recording=rec)
+        rec.set_sinks(rr.GrpcSink(spawn_viewer()), default_blueprint=bp)
     rec.send_recording_name(f"{run.run_id or Path(path).stem} ({Path(path).name})")
     rows = log_run(run, rec)
     rec.flush()

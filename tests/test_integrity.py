@@ -1,0 +1,241 @@
+"""Nothing lost, nothing crashes (issue 12): what a user meets when input is bad.
+
+* a message is valid per key in its run, not per byte (``schemas.validate``): random bytes,
+  an empty payload, a valid message of another loop are protocol errors, never acted on;
+* stray messages on a real run's keys are counted and kept raw, and the run is unchanged;
+* bad scenario files are reported at once, with file and key, before anything starts;
+* no display: ``ncs view`` fails at once naming the alternatives, ``ncs run --rerun``
+  records and says the live view was not shown;
+* node logs: where they are is printed; they are removed after a run that succeeded
+  unless ``--keep-logs``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from busutil import ROOT, export_csv, simulate_csv
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from bus.net import NetConfig, free_port, open_session
+from ncs.launch.launcher import launch
+from ncs.recording.reader import open_recording
+from schemas import keys
+from schemas import messages as m
+from schemas import scenario as sc
+from schemas.errors import ProtocolError
+from schemas.validate import RunContext, decode_for
+
+RR = ROOT / "scenarios" / "round-robin.toml"
+RUN = "r20261216000000-abcdef"
+CTX = RunContext.of(sc.load(RR), run_id=RUN, ticks=60)
+RECEIVED = [  # every key a node of the run receives on
+    keys.advance(RUN, "loop-a"),
+    keys.measurement(RUN, "loop-b"),
+    keys.reply(RUN, "loop-c"),
+    keys.run_start(RUN),
+    keys.run_stop(RUN),
+    keys.node_status(RUN, "plant/loop-a"),
+    keys.record(RUN, "plant/loop-a"),
+    keys.ack(RUN, "plant/loop-a"),
+]
+
+
+@pytest.mark.parametrize("key", [k for k in RECEIVED if "/run/" not in k])
+@pytest.mark.parametrize("data", [b"", b"\x08\x01"], ids=["empty", "08-01"])
+def test_an_empty_or_tiny_payload_is_no_message(key: str, data: bytes) -> None:
+    """Before, an empty payload decoded as a Measurement of loop 0 at tick 0 without a
+    state and was answered; two bytes were a reply. (RunStart and RunStop have no field
+    that an empty payload could contradict besides their required mode and reason.)"""
+    with pytest.raises(ProtocolError):
+        decode_for(CTX, key, data)
+
+
+def test_an_empty_payload_is_no_run_start_or_stop() -> None:
+    for key in (keys.run_start(RUN), keys.run_stop(RUN)):
+        with pytest.raises(ProtocolError):
+            decode_for(CTX, key, b"")
+
+
+@settings(max_examples=2000, deadline=None, derandomize=True)
+@given(key=st.sampled_from(RECEIVED), data=st.binary(max_size=48))
+def test_random_bytes_are_a_protocol_error_or_a_message_of_this_run(key: str, data: bytes):
+    try:
+        msg = decode_for(CTX, key, data)
+    except ProtocolError:
+        return
+    _, kind, name = keys.parse(key)
+    assert CTX.problem(kind, name, msg) is None  # and so it is one this run can have
+
+
+def test_a_valid_message_of_another_loop_is_rejected() -> None:
+    meas = m.Measurement(loop=1, t=3, stamp_ns=1, x=(0.0, 0.0, 0.0))  # loop-b's index
+    with pytest.raises(ProtocolError, match="loop index 1 on the key of loop 'loop-a'"):
+        decode_for(CTX, keys.measurement(RUN, "loop-a"), m.encode(meas))
+    assert decode_for(CTX, keys.measurement(RUN, "loop-b"), m.encode(meas)) == meas
+    short = m.Measurement(loop=1, t=3, stamp_ns=1, x=(0.0,))
+    with pytest.raises(ProtocolError, match="1 components, the loop has 3"):
+        decode_for(CTX, keys.measurement(RUN, "loop-b"), m.encode(short))
+    late = m.Measurement(loop=1, t=60, stamp_ns=1, x=(0.0, 0.0, 0.0))
+    with pytest.raises(ProtocolError, match="outside the run's ticks 0..59"):
+        decode_for(CTX, keys.measurement(RUN, "loop-b"), m.encode(late))
+    with pytest.raises(ProtocolError, match="not a key of run"):
+        decode_for(CTX, keys.measurement("other", "loop-b"), m.encode(meas))
+
+
+@pytest.mark.integration
+def test_stray_messages_on_a_run_are_counted_and_change_nothing(tmp_path) -> None:
+    """An empty measurement, a two-byte reply, a measurement of another loop and garbage on
+    an advance, sent by a stranger all through a real run: the run completes, its export is
+    the in-process run's, the receivers counted them and the recording keeps them raw."""
+    port, run_id = free_port(), keys.new_run_id()
+    done = threading.Event()
+    other = m.encode(m.Measurement(loop=1, t=0, stamp_ns=1, x=(0.0, 0.0, 0.0)))
+    stray = [
+        (keys.measurement(run_id, "loop-a"), b""),
+        (keys.reply(run_id, "loop-b"), b"\x08\x01"),
+        (keys.measurement(run_id, "loop-c"), other),
+        (keys.advance(run_id, "loop-a"), b"\x12\x34garbage"),
+    ]
+    sent = [0]
+
+    def stranger() -> None:
+        with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+            while not done.is_set():
+                for k, data in stray:
+                    s.put(k, data)
+                    sent[0] += 1
+                time.sleep(0.005)
+
+    th = threading.Thread(target=stranger, daemon=True)
+    th.start()
+    try:
+        rep = launch(sc.load(RR), out=tmp_path / "s.mcap", ticks=300, port=port, run_id=run_id)
+    finally:
+        done.set()
+        th.join(10)
+    assert rep.returncode == 0, rep.message
+    assert sent[0] > 40
+    assert export_csv(rep.out) == simulate_csv(RR, 300)
+    rec = open_recording(rep.out)
+    meta = rec.metadata()["recorder"]
+    assert meta["count_check"] == "ok", meta
+    raw = {t: n for t, n in rec.summary_counts().items() if t.endswith("/_invalid")}
+    for k, _ in stray:
+        assert raw.get(k + "/_invalid", 0) >= 1, (k, raw)
+
+
+# --------------------------------------------------------------------------- scenario files
+
+
+def _ncs(*argv: str, env: dict | None = None, timeout: float = 120):
+    t0 = time.monotonic()
+    r = subprocess.run(
+        [sys.executable, "-m", "ncs.cli", *argv],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        env=env,
+        timeout=timeout,
+    )
+    return r, time.monotonic() - t0
+
+
+BAD = """
+[run]
+ticks = 100000000000000000000
+[[loops]]
+name = "a"
+model = "m"
+x0 = [1.0]
+P = [[1.0]]
+c = 0.9
+algorithm = 1
+M = 1
+[models.m]
+kind = "python"
+function = "no_such_module_here:f"
+n = 1
+m = 1
+"""
+
+
+def test_a_bad_scenario_is_reported_at_once_before_anything_starts(tmp_path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(BAD)
+    run_id = keys.new_run_id()
+    r, _ = _ncs("run", str(bad), "--run-id", run_id, "--out", str(tmp_path / "x.mcap"))
+    assert r.returncode == 2, r.stderr
+    assert f"{bad}: 2 problems" in r.stderr
+    assert "run.ticks: expected an integer <= 1000000000" in r.stderr
+    assert "models.m.function: cannot load 'no_such_module_here:f'" in r.stderr
+    assert not (tmp_path / "x.mcap").exists()
+    import tempfile
+
+    assert not list(Path(tempfile.gettempdir()).glob(f"ncs-{run_id}-*"))  # nothing started
+
+
+def test_a_scenario_that_is_not_utf8_is_a_config_error(tmp_path) -> None:
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes("[run]\n# Gr\xfc\xdfe\n".encode("latin-1"))
+    for cmd in ("simulate", "run", "certify"):
+        r, _ = _ncs(cmd, str(bad))
+        assert r.returncode == 2, (cmd, r.stderr)
+        assert f"{bad}: not UTF-8 text (byte 10" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr
+
+
+# --------------------------------------------------------------------------- no display
+
+
+def _no_display() -> dict:
+    env = dict(os.environ)
+    env.pop("DISPLAY", None)
+    env.pop("WAYLAND_DISPLAY", None)
+    return env
+
+
+def test_view_without_a_display_fails_at_once_naming_the_alternatives(tmp_path) -> None:
+    out = tmp_path / "s.mcap"
+    r, _ = _ncs("simulate", str(RR), "--ticks", "12", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    r, took = _ncs("view", str(out), env=_no_display(), timeout=30)
+    assert r.returncode == 2, r.stderr
+    for alternative in ("--save", "--connect", "--serve-web"):
+        assert alternative in r.stderr
+    print(f"ncs view without a display: exit 2 after {took:.2f} s")
+
+
+@pytest.mark.integration
+def test_run_with_rerun_but_no_display_records_and_says_so(tmp_path) -> None:
+    out = tmp_path / "r.mcap"
+    r, _ = _ncs("run", str(RR), "--ticks", "12", "--rerun", "--out", str(out), env=_no_display())
+    assert r.returncode == 0, r.stderr
+    assert "the live view is not shown: there is no display" in r.stderr
+    assert export_csv(out) == simulate_csv(RR, 12)
+
+
+# --------------------------------------------------------------------------- logs
+
+
+@pytest.mark.integration
+def test_node_logs_are_printed_and_removed_after_a_good_run_unless_kept(tmp_path) -> None:
+    import re
+
+    for keep in (False, True):
+        argv = ["run", str(RR), "--ticks", "6", "--out", str(tmp_path / "l.mcap")]
+        r, _ = _ncs(*argv, *(["--keep-logs"] if keep else []))
+        assert r.returncode == 0, r.stderr
+        logdir = Path(re.search(r"logs in (\S+)", r.stderr).group(1))
+        assert "8 processes" in r.stderr
+        assert logdir.is_dir() == keep, (keep, logdir)
+        if keep:
+            assert {p.name for p in logdir.glob("*.log")} >= {"scheduler.log", "recorder.log"}
+            assert f"logs kept in {logdir}" in r.stdout
