@@ -125,6 +125,7 @@ class Node:
             int(os.environ.get("NCS_PARENT_PID") or os.getppid()) if exit_with_parent else None
         )
         self._batch: list[tuple[str, str, bytes]] | None = None  # (batch kind, key, bytes)
+        self._batch_since = 0  # when the oldest message held in _batch was published
         self._batch_kind: dict[str, str | None] = {}  # key -> its batch kind (cache)
         self._batch_filters: dict[str, EntryFilter] = {}
         self._needed: set[str] = set()
@@ -226,6 +227,8 @@ class Node:
             if kind == "?":
                 kind = self._batch_kind[key] = keys.batch_kind_of(key)
             if kind is not None:
+                if not self._batch:
+                    self._batch_since = time.monotonic_ns()
                 self._batch.append((kind, key, data))
                 return
         self._put(key, data)
@@ -276,19 +279,30 @@ class Node:
             yield
             return
         self._batch = []
+        self._batch_since = 0
         try:
             yield
         finally:
-            held, self._batch = self._batch, None
-            by_kind: dict[str, list[tuple[str, bytes]]] = {}
-            for kind, key, data in held:
-                by_kind.setdefault(kind, []).append((key, data))
-            for kind, items in by_kind.items():
-                if len(items) == 1:
-                    self._put(*items[0])
-                else:
-                    batch = Batch(entries=tuple(BatchEntry(key=k, payload=d) for k, d in items))
-                    self._put(keys.batch(self.run_id, kind, self.node), encode(batch))
+            self.send_held()
+            self._batch = None
+
+    def send_held(self, *, older_than_ns: int = 0) -> None:
+        """Inside :meth:`batching`: send what is held now, if the oldest of it has waited
+        ``older_than_ns`` (a node whose work per message is long sends as it goes, so that
+        the loops it answers first need not wait for the others)."""
+        held = self._batch
+        if not held or time.monotonic_ns() - self._batch_since < older_than_ns:
+            return
+        self._batch = []
+        by_kind: dict[str, list[tuple[str, bytes]]] = {}
+        for kind, key, data in held:
+            by_kind.setdefault(kind, []).append((key, data))
+        for kind, items in by_kind.items():
+            if len(items) == 1:
+                self._put(*items[0])
+            else:
+                batch = Batch(entries=tuple(BatchEntry(key=k, payload=d) for k, d in items))
+                self._put(keys.batch(self.run_id, kind, self.node), encode(batch))
 
     def status(self, state: NodeState, detail: str = "", *, tick: int = 0) -> None:
         """Publish this node's NodeStatus (also recorded) with its counts so far."""
@@ -304,6 +318,7 @@ class Node:
             detail=detail,
             pid=os.getpid(),
             tick=tick,
+            cpu_ns=time.process_time_ns(),
         )
         self.publish(keys.node_status(self.run_id, self.node), msg)
 

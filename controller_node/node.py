@@ -29,6 +29,10 @@ from schemas.validate import RunContext
 
 log = logging.getLogger(__name__)
 
+# replies held for a batch go out once the oldest waited this long (the time of about one
+# small solve): trivial answers ("grant unused") still share a message
+SEND_AFTER_NS = 200_000
+
 
 def serve(
     *, scenario: sc.Scenario, run_id: str, loops: list[str], node: Node, solver: str = "sqp"
@@ -72,6 +76,9 @@ def serve(
                         node.publish(k_reply[msg.loop], reply)
                         last[msg.loop] = msg.t
                         handled += 1
+                        # replies go out as solves finish, in batches of what took less
+                        # than SEND_AFTER_NS: loops answered first need not wait for all
+                        node.send_held(older_than_ns=SEND_AFTER_NS)
                     elif isinstance(msg, RunStop):
                         stop = msg
                         node.need(())  # the scheduler may leave now

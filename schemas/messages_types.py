@@ -313,6 +313,8 @@ class NodeStatus(_rules.NodeStatusRules):
     pid: int = 0
     # the scheduler's RUNNING heartbeat: every loop has applied the ticks before this one
     tick: int = 0
+    # CPU time (user and system) the node's process has used so far
+    cpu_ns: int = 0
 
     def __post_init__(self) -> None:
         if type(self.state) is not NodeState:
@@ -708,6 +710,7 @@ def _to_NodeStatus(m: NodeStatus) -> Any:
         detail=m.detail,
         pid=m.pid,
         tick=m.tick,
+        cpu_ns=m.cpu_ns,
     )
 
 
@@ -722,6 +725,7 @@ def _from_NodeStatus(p: Any) -> NodeStatus:
         detail=p.detail,
         pid=p.pid,
         tick=p.tick,
+        cpu_ns=p.cpu_ns,
     )
 
 

@@ -64,16 +64,52 @@ def run(path: Path, out: Path, **kw):
     return rep
 
 
-@pytest.mark.parametrize("name,ticks", [("paper.toml", 60), ("round-robin.toml", 60)])
-def test_lockstep_export_equals_simulate(tmp_path, name, ticks):
+SHIPPED = sorted(p.name for p in (ROOT / "scenarios").glob("*.toml"))
+
+
+@pytest.mark.parametrize("group", [False, True], ids=["process-per-node", "group"])
+@pytest.mark.parametrize("name", SHIPPED)
+def test_lockstep_export_equals_simulate(tmp_path, name, group):
+    """Every shipped scenario, in both layouts: the loops run ahead of each other on the
+    bus, and every state, input and status is the in-process run's, byte for byte."""
     path = ROOT / "scenarios" / name
-    rep = run(path, tmp_path / "run.mcap", ticks=ticks)
+    ticks = 60
+    rep = run(path, tmp_path / "run.mcap", ticks=ticks, group=group, mode="lockstep")
     kids = [k for k in rep.children if k.startswith(("plant/", "controller/"))]
-    assert len(kids) == 2 * len(sc.load(path).loops)  # each node in its own process
+    assert len(kids) == (2 if group else 2 * len(sc.load(path).loops))
     bus = export_csv(rep.out)
     ref = simulate_csv(path, ticks)
     assert bus.count("\n") == ticks * len(sc.load(path).loops) + 1
     assert bus == ref  # byte for byte: same floats, so certainly within 1e-9
+
+
+def test_loops_run_ahead_of_each_other_within_the_lead_bound(tmp_path):
+    """Lockstep keeps a barrier per loop: a loop whose controller answers at once runs ahead
+    of one whose solves take milliseconds (Algorithm 3, N = 60), never by more than
+    --max-lead ticks, and both are what they are in-process. The lead is read from the
+    recorded Advances: at each Advance the scheduler sent, the ticks each loop had begun."""
+    chain = "[[0.9, 1.0, 0.0], [0.0, 0.9, 1.0], [0.0, 0.0, 0.9]]"
+    head = (
+        '[run]\nticks = 200\n[channel]\nschedule = "all"\n'
+        f'[models.chain]\nkind = "linear"\nA = {chain}\nB = [[0.0], [0.0], [1.0]]\n'
+    )
+    path = scenario_file(
+        tmp_path,
+        head,
+        [{"name": "slow", "alg": 3, "M": 3, "N": 60}, {"name": "quick", "alg": 1, "M": 10}],
+    )
+    path.write_text(path.read_text().replace('model = "reference"', 'model = "chain"'))
+    lead_bound = 12
+    rep = run(path, tmp_path / "lead.mcap", max_lead=lead_bound)
+    pos = {0: 0, 1: 0}
+    leads = []
+    advances = sorted((m.stamp_ns, m.loop, m.t) for _, m in messages(rep.out, "/advance"))
+    for _stamp, loop, t in advances:
+        pos[loop] = t
+        leads.append(pos[1] - pos[0])
+    assert max(abs(x) for x in leads) <= lead_bound
+    assert max(leads) >= lead_bound // 2, "the quick loop never ran ahead"
+    assert export_csv(rep.out) == simulate_csv(path)
 
 
 def test_round_robin_grants_and_one_sequence_per_block(tmp_path):

@@ -159,6 +159,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         detail=TEXT,
         pid=I32,
         tick=I64,
+        cpu_ns=I64,
     ),
     m.RunStop: st.builds(
         m.RunStop,

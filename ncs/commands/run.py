@@ -11,6 +11,7 @@ from pathlib import Path
 from bus.net import check_endpoint
 from ncs.commands.argtypes import tick_count
 from ncs.commands.common import load_scenario
+from ncs.launch.forkserver import stop_forkserver
 from ncs.launch.launcher import launch
 from ncs.viz.viewer import has_display, no_display_error
 
@@ -118,6 +119,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     finally:
         signal.signal(signal.SIGTERM, previous)
+        stop_forkserver()
     if rep.returncode == 0:
         kept = f"; logs kept in {rep.logdir}" if rep.logdir else ""
         print(

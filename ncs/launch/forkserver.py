@@ -61,6 +61,21 @@ def _child(module: str, argv: list[str], log_path: str, env: dict[str, str], tit
     sys.exit(main(argv))
 
 
+def stop_forkserver() -> None:
+    """Stop the forkserver and wait for it (its CPU time then counts among this process's
+    children, as the nodes' count among its). Best effort: a private API of multiprocessing."""
+    if _CONTEXT is None:
+        return
+    from multiprocessing import forkserver
+
+    stop = getattr(forkserver._forkserver, "_stop", None)
+    if stop is not None:
+        try:
+            stop()
+        except OSError:
+            pass
+
+
 class NodeProcess:
     """A node process from the forkserver, with ``subprocess.Popen``'s interface."""
 
