@@ -315,7 +315,9 @@ def _tick_intervals_us(path: Path, run_id: str) -> list[float]:
     from schemas.messages import Tick, decode
 
     stamps = {}
-    for _tp, _s, _ns, data in open_recording(path).iter([keys.tick(run_id)], log_time_order=False):
+    for _tp, _s, _ns, data in open_recording(path).iter(
+        [keys.topic(keys.tick(run_id))], log_time_order=False
+    ):
         tk = decode(Tick, data)
         stamps[tk.t] = tk.stamp_ns
     ts = [stamps[t] for t in sorted(stamps)]

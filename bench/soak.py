@@ -187,7 +187,7 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
 
     rec = open_recording(path)
     tick_stamp: dict[int, int] = {}
-    for _tp, _s, _ns, data in rec.iter([keys.tick(run_id)], log_time_order=False):
+    for _tp, _s, _ns, data in rec.iter([keys.topic(keys.tick(run_id))], log_time_order=False):
         tk = decode(Tick, data)
         tick_stamp[tk.t] = tk.stamp_ns
     t0 = tick_stamp[0]
@@ -207,7 +207,9 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
     by_loop: Counter[int] = Counter()
     late_ns = []
     kinds: Counter[str] = Counter()
-    for _tp, _s, _ns, data in rec.iter([keys.channel_event(run_id)], log_time_order=False):
+    for _tp, _s, _ns, data in rec.iter(
+        [keys.topic(keys.channel_event(run_id))], log_time_order=False
+    ):
         ev = decode(ChannelEvent, data)
         kinds[ev.kind.name.lower()] += 1
         if ev.kind != ChannelEventKind.DEADLINE_MISS:

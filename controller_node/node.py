@@ -60,17 +60,14 @@ def serve(
             while (more := node.next(0.0)) is not None:  # everything already waiting
                 batch.append(more[1])
             newest = newest_per_loop(batch)
+            passed: dict[int, list[int]] = {}  # loop -> ticks of measurements skipped now
             stop = None
             with node.batching():  # the replies to what was waiting: one put
                 for msg in batch:
                     if isinstance(msg, Measurement):
-                        if msg.t <= last.get(msg.loop, -1):  # older than one answered
-                            skipped += 1
-                            node.log(k_event, skipped_event(msg, last[msg.loop]))
-                            continue
-                        if newest[msg.loop] is not msg:
-                            skipped += 1
-                            node.log(k_event, skipped_event(msg, newest[msg.loop].t))
+                        if msg.t <= last.get(msg.loop, -1) or newest[msg.loop] is not msg:
+                            # older than one answered, or than one waiting: answered no more
+                            passed.setdefault(msg.loop, []).append(msg.t)
                             continue
                         reply = ctrls[msg.loop].on_measurement(msg, time.time_ns())
                         node.publish(k_reply[msg.loop], reply)
@@ -83,6 +80,9 @@ def serve(
                         stop = msg
                         node.need(())  # the scheduler may leave now
                         break
+                for loop, ticks in passed.items():  # one event per loop and drain
+                    skipped += len(ticks)
+                    node.log(k_event, skipped_event(loop, ticks, newest[loop].t))
             if stop is not None:  # after the batch went out, so that the counts hold it
                 ok = node.finish(
                     NodeState.DONE,
@@ -108,13 +108,18 @@ def newest_per_loop(batch: list) -> dict[int, Measurement]:
     return newest
 
 
-def skipped_event(msg: Measurement, newer_t: int) -> ChannelEvent:
+def skipped_event(loop: int, ticks: list[int], newer_t: int) -> ChannelEvent:
+    """One event for the measurements of ``loop`` at ``ticks`` that the controller skipped
+    at once (logging each on its own was itself a cost that grew with the backlog)."""
+    ticks = sorted(ticks)
+    span = f"t={ticks[0]}" if len(ticks) == 1 else f"{len(ticks)} of t={ticks[0]}..{ticks[-1]}"
     return ChannelEvent(
-        t=msg.t,
+        t=ticks[0],
         stamp_ns=time.time_ns(),
-        loop=msg.loop,
+        loop=loop,
         kind=ChannelEventKind.SKIPPED_MEASUREMENT,
-        detail=f"measurement of t={msg.t} skipped: the one of t={newer_t} was already waiting",
+        detail=f"measurements {span} skipped: t={newer_t} was answered (or had been)",
+        ticks=tuple(ticks),
     )
 
 

@@ -86,9 +86,11 @@ class Recorder:
         return name
 
     def write(self, key: str, data: bytes, log_ns: int, publish_ns: int, node: str) -> None:
-        """One record of ``node``; a key that is not one of the run's is kept raw."""
+        """One record of ``node``, on its key's topic; a key that is not one of the run's is
+        kept raw."""
         schema = self._schema_of(key)
-        topic = key if schema or key.endswith("/_invalid") else key + "/_invalid"
+        raw = key if schema or key.endswith("/_invalid") else key + "/_invalid"
+        topic = keys.topic(raw)
         self.writer.write(topic, schema, data, log_time_ns=log_ns, publish_time_ns=publish_ns)
         self.counts[topic] += 1
         self.by_node[node][key] += 1
@@ -124,7 +126,7 @@ class Recorder:
             self.invalid += 1
             if self.invalid <= 10 or self.invalid % 1000 == 0:
                 log.error("protocol error #%d on %s: %s (kept raw)", self.invalid, key, exc)
-            self.writer.write(key + "/_invalid", "", data, log_time_ns=time.time_ns())
+            self.writer.write(keys.topic(key) + "/_invalid", "", data, log_time_ns=time.time_ns())
             return None
         expected = self.next_seq.get(node, 0)
         if batch.seq != expected:

@@ -22,8 +22,12 @@ and keys that only the recording holds (a node logs them, nobody receives them):
     ncs/<run>/channel/apply                Apply            (recordings made before Advance)
 
 Batches, record batches and acks are never MCAP topics: the recorder records each entry on
-its own key. The other strings are the MCAP channel topics and the Rerun entity paths.
-:data:`KIND_SCHEMA` is the one topic -> schema table; :func:`schema_for` reads it for a key.
+its own key. A key's MCAP topic, and its Rerun entity path, is the key without its
+``ncs/<run>`` prefix (:func:`topic`: ``/loop/loop-a/state``), the same from run to run, so
+that a Foxglove layout or a Rerun blueprint made for one recording fits the next; the run id
+is in the recording's metadata. Recordings made before carry the whole key as the topic:
+:func:`parse_topic` reads both. :data:`KIND_SCHEMA` is the one kind -> schema table;
+:func:`schema_for` reads it for a key.
 
 Run ids, loop names and node-name segments are made of ASCII letters, digits, ``-``, ``_`` and
 ``.``: anything else (``/ * $ ? #``, spaces, empty) would change the meaning of a key
@@ -263,6 +267,25 @@ def parse(key: str) -> tuple[str, str, str | None]:
     raise ProtocolError(f"{key!r} is not an ncs key expression")
 
 
+def topic(key: str) -> str:
+    """The MCAP topic and Rerun entity path of ``key``: ``ncs/<run>/loop/a/state`` ->
+    ``/loop/a/state``; a string that is not under ``ncs/<run>/`` is its own topic."""
+    parts = key.split("/", 2)
+    if len(parts) == 3 and parts[0] == ROOT and parts[2]:
+        return "/" + parts[2]
+    return key
+
+
+def parse_topic(topic_: str) -> tuple[str | None, str, str | None]:
+    """``(run_id or None, kind, loop_or_node or None)`` of a recording's topic: a stable
+    topic (``/loop/a/state``, run id None) or a whole key (recordings made before).
+    ProtocolError for a topic that is neither."""
+    if isinstance(topic_, str) and topic_.startswith("/"):
+        _, kind, name = parse(f"{ROOT}/_{topic_}")
+        return None, kind, name
+    return parse(topic_)
+
+
 def schema_for(key: str) -> type:
     """The message dataclass published on ``key`` (ProtocolError for liveliness keys)."""
     kind = parse(key)[1]
@@ -301,6 +324,7 @@ __all__ = [
     "new_run_id",
     "node_status",
     "parse",
+    "parse_topic",
     "record",
     "reply",
     "run_start",
@@ -308,4 +332,5 @@ __all__ = [
     "schema_for",
     "state",
     "tick",
+    "topic",
 ]

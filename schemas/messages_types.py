@@ -286,10 +286,14 @@ class ChannelEvent(_rules.ChannelEventRules):
     delay_ticks: int = 0
     lateness_ns: int = 0
     detail: str = ""
+    # SKIPPED_MEASUREMENT: the ticks of every measurement of the loop skipped at once (t is the first of them); recordings made before hold one event per tick and no ticks here
+    ticks: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if type(self.kind) is not ChannelEventKind:
             object.__setattr__(self, "kind", ChannelEventKind(self.kind))
+        if type(self.ticks) is not tuple:
+            object.__setattr__(self, "ticks", tuple(self.ticks))
         self._check()
 
 
@@ -679,6 +683,7 @@ def _to_ChannelEvent(m: ChannelEvent) -> Any:
         delay_ticks=m.delay_ticks,
         lateness_ns=m.lateness_ns,
         detail=m.detail,
+        ticks=m.ticks,
     )
 
 
@@ -691,6 +696,7 @@ def _from_ChannelEvent(p: Any) -> ChannelEvent:
         delay_ticks=p.delay_ticks,
         lateness_ns=p.lateness_ns,
         detail=p.detail,
+        ticks=tuple(p.ticks),
     )
 
 

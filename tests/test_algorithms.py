@@ -407,9 +407,9 @@ def test_a_controller_behind_answers_only_the_newest_measurement_of_each_loop():
     newest = newest_per_loop([a0, b1, a3, stop, b4, a6])
     assert newest == {0: a6, 1: b4} and newest[0] is a6
     assert newest_per_loop([a3]) == {0: a3}  # alone in the inbox: answered (lockstep case)
-    ev = skipped_event(a0, 6)
+    ev = skipped_event(0, [3, 0], 6)  # one event for every measurement of a loop skipped
     assert ev.kind == ChannelEventKind.SKIPPED_MEASUREMENT and (ev.t, ev.loop) == (0, 0)
-    assert "t=6" in ev.detail
+    assert ev.ticks == (0, 3) and "2 of t=0..3" in ev.detail and "t=6" in ev.detail
 
 
 def test_the_soak_plants_stay_finite_on_fallback_inputs_where_the_reference_plant_overflows():

@@ -245,8 +245,8 @@ def assert_counts_complete(path: Path) -> None:
     for m in finals.values():
         claimed.update(m.published)
     assert claimed
-    for topic, n in claimed.items():
-        assert counts.get(topic, 0) >= n, topic
+    for key, n in claimed.items():
+        assert counts.get(keys.topic(key), 0) >= n, key
 
 
 def test_garbled_payload_rejected_counted_and_run_goes_on(tmp_path):
@@ -292,7 +292,7 @@ def test_garbled_payload_rejected_counted_and_run_goes_on(tmp_path):
     n = finals[-1].protocol_errors
     assert n >= 1 and len(errors) == min(n, 10) + n // 1000
     invalid = open_recording(rep.out).summary_counts()[
-        keys.measurement(run_id, "loop-b") + "/_invalid"
+        keys.topic(keys.measurement(run_id, "loop-b")) + "/_invalid"
     ]
     assert invalid >= 1  # the recorder kept the raw garbage too
     assert export_csv(rep.out) == simulate_csv(path, 600)  # and the loops were unaffected
@@ -328,8 +328,9 @@ def test_two_runs_at_once_do_not_mix(tmp_path):
         th.join(150)
     assert {t: r.returncode for t, r in reps.items()} == {"one": 0, "two": 0}
     for tag, rep in reps.items():
-        topics = open_recording(rep.out).summary_counts()
-        assert all(t.startswith(f"ncs/{rep.run_id}/") for t in topics), tag
+        rec = open_recording(rep.out)
+        assert rec.metadata()["run"]["run_id"] == rep.run_id, tag
+        assert all(t.startswith("/") for t in rec.summary_counts()), tag  # stable topics
         assert export_csv(rep.out) == simulate_csv(path, 40)
 
 
@@ -443,8 +444,8 @@ def test_live_rerun_stream_from_the_recorder(tmp_path):
         if not chunk.is_static:
             rows[chunk.entity_path.lstrip("/")] += chunk.num_rows
     for name in ("loop-a", "loop-b", "loop-c"):
-        assert rows[f"ncs/{rep.run_id}/loop/{name}/state/x"] == 30
-        assert rows[f"ncs/{rep.run_id}/loop/{name}/reply/solve_time_ms"] == 10
+        assert rows[f"loop/{name}/state/x"] == 30  # stable entity paths, no run id
+        assert rows[f"loop/{name}/reply/solve_time_ms"] == 10
     assert export_csv(rep.out) == simulate_csv(ROOT / "scenarios" / "round-robin.toml", 30)
 
 
@@ -489,7 +490,7 @@ def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path)
     assert len(states) == 8000 and all(np.isfinite(s.x).all() for s in states)
     assert open_recording(rep.out).metadata()["recorder"]["count_check"] == "ok"
     events = [m for _, m in messages(rep.out, "/channel/event")]
-    skipped = {e.t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT}
+    skipped = {t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT for t in e.ticks}
     replied = [m.t for _, m in messages(rep.out, "/loop/fast/reply")]
     measured = {m.t for _, m in messages(rep.out, "/loop/fast/measurement")}
     assert skipped, "the controller never fell behind at 10 kHz?"
@@ -527,7 +528,7 @@ def test_a_reply_that_does_not_come_within_a_second_is_a_miss_then_and_only_once
     for e in given_up:
         assert e.t - int(grant.search(e.detail).group(1)) >= horizon
     assert len({e.t for e in given_up}) > 1  # logged as they are given up, not all at the end
-    skipped = {e.t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT}
+    skipped = {t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT for t in e.ticks}
     assert skipped and skipped <= set(per_grant)  # every unanswered grant is one miss
 
 
@@ -662,11 +663,11 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
     rec = open_recording(rep.out)
     assert rec.metadata()["recorder"]["count_check"] == "ok"
     counts = rec.summary_counts()
-    assert counts[keys.run_stop(run_id)] == 1  # the smuggled one was not taken
-    assert counts[keys.state(run_id, "loop-a")] == 300
+    assert counts[keys.topic(keys.run_stop(run_id))] == 1  # the smuggled one was not taken
+    assert counts[keys.topic(keys.state(run_id, "loop-a"))] == 300
     assert not [t for t in counts if "/batch/" in t and not t.endswith("/_invalid")]
-    assert counts.get(k_smuggle + "/_invalid", 0) >= 1
-    assert counts.get(k_garbage + "/_invalid", 0) >= 2
+    assert counts.get(keys.topic(k_smuggle) + "/_invalid", 0) >= 1
+    assert counts.get(keys.topic(k_garbage) + "/_invalid", 0) >= 2
     assert seen and max(seen) == 3  # the three loops' first advances went as one put
     finals = [
         m

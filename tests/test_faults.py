@@ -211,7 +211,7 @@ def check_recording(
         assert not rec.truncated, rec.warnings
     ticks = {
         decode(Tick, d).t
-        for _tp, _s, _ns, d in rec.iter([keys.tick(run.run_id)], log_time_order=False)
+        for _tp, _s, _ns, d in rec.iter([keys.topic(keys.tick(run.run_id))], log_time_order=False)
     }
     if truncated_ok:  # a killed recorder: what it wrote is readable, the run's header first
         assert rec.metadata()["run"]["run_id"] == run.run_id
@@ -255,7 +255,7 @@ def test_kill_9_of_a_node_ends_the_run_with_its_name(router, tmp_path, node, mod
         finals = {
             st.node: st
             for _tp, _s, _ns, d in got["rec"].iter(log_time_order=False)
-            if _tp.startswith(f"ncs/{run_id}/node/")
+            if _tp.startswith("/node/")
             for st in [decode(NodeStatus, d)]
             if st.state in (NodeState.DONE, NodeState.FAILED)
         }
@@ -263,7 +263,9 @@ def test_kill_9_of_a_node_ends_the_run_with_its_name(router, tmp_path, node, mod
         assert others <= set(finals), sorted(others - set(finals))
         stops = [
             decode(RunStop, d).detail
-            for _tp, _s, _ns, d in got["rec"].iter([keys.run_stop(run_id)], log_time_order=False)
+            for _tp, _s, _ns, d in got["rec"].iter(
+                [keys.topic(keys.run_stop(run_id))], log_time_order=False
+            )
         ]
         if node != "scheduler":
             assert stops and f"node {node} vanished" in stops[0], stops
@@ -322,7 +324,9 @@ def test_garbage_flood_on_the_run_keys_is_rejected_and_recorded(router, tmp_path
     assert int(got["meta"]["invalid"]) == invalid
     events = [
         decode(ChannelEvent, d)
-        for _tp, _s, _ns, d in rec.iter([keys.channel_event(run_id)], log_time_order=False)
+        for _tp, _s, _ns, d in rec.iter(
+            [keys.topic(keys.channel_event(run_id))], log_time_order=False
+        )
     ]
     assert any(e.kind == ChannelEventKind.PROTOCOL_ERROR for e in events)
     # and none of it changed the closed loop: the first 60 ticks are those of simulate

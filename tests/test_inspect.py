@@ -115,7 +115,7 @@ def expected(path: Path, window: tuple[int | None, int | None] | None = None) ->
         first = log_time if first is None else min(first, log_time)
         last = log_time if last is None else max(last, log_time)
         msg = decode(schema, data)
-        kind, loop = keys.parse(topic)[1:]
+        kind, loop = keys.parse_topic(topic)[1:]
         if kind == "state":
             states[loop].append(msg)
         elif kind == "reply":
@@ -262,7 +262,7 @@ def test_text_summary(sim_run, capsys):
     out = capsys.readouterr().out
     assert "Run id:" in out and "sim (in-process)" in out
     # tick, event, run start and stop, and per loop advance, measurement, reply, state
-    assert "Topics: 28" in out and "ncs/sim/loop/alg2-perturbed/state" in out
+    assert "Topics: 28" in out and "/loop/alg2-perturbed/state" in out
     assert "Loop alg2-perturbed (index 3): algorithm 2, M 6" in out
     assert "infeasible" in out and "solver time p50" in out
     assert "WARNING" not in out
@@ -272,7 +272,7 @@ def test_invalid_and_undecodable_messages_are_counted(sim_run, tmp_path, caplog)
     out = tmp_path / "garbage.mcap"
     with open(sim_run, "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
-    state = "ncs/sim/loop/alg1-nominal/state"
+    state = "/loop/alg1-nominal/state"
     with RecordingWriter(out, metadata=meta) as w:
         for topic, schema, log_time, data in raw_messages(sim_run):
             w.write(topic, schema, data, log_time_ns=log_time)
@@ -337,7 +337,7 @@ def test_truncated_file_is_read_as_far_as_intact(chunked_run, tmp_path, capsys, 
     assert all(v["encoding"] == "protobuf" for v in report["topics"].values())
     assert report["ticks_done"] is None and report["stop_reason"] is None
     for name, lp in report["loops"].items():  # the loop numbers cover what was read
-        assert lp["states"] == want.get(f"ncs/sim/loop/{name}/state", 0)
+        assert lp["states"] == want.get(f"/loop/{name}/state", 0)
     capsys.readouterr()
     assert cli.main(["inspect", str(short)]) == 0
     text = capsys.readouterr().out

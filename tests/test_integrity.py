@@ -129,7 +129,7 @@ def test_stray_messages_on_a_run_are_counted_and_change_nothing(tmp_path) -> Non
     assert meta["count_check"] == "ok", meta
     raw = {t: n for t, n in rec.summary_counts().items() if t.endswith("/_invalid")}
     for k, _ in stray:
-        assert raw.get(k + "/_invalid", 0) >= 1, (k, raw)
+        assert raw.get(keys.topic(k) + "/_invalid", 0) >= 1, (k, raw)
 
 
 # --------------------------------------------------------------------------- scenario files

@@ -147,6 +147,7 @@ STRATEGIES: dict[type, st.SearchStrategy] = {
         delay_ticks=I32,
         lateness_ns=I64,
         detail=TEXT,
+        ticks=st.lists(I64, max_size=4).map(tuple),
     ),
     m.NodeStatus: st.builds(
         m.NodeStatus,

@@ -436,12 +436,13 @@ def test_realtime_with_delay_and_loss_records_deadline_misses(lab: Lab, tmp_path
     rec = open_recording(out)
     assert not rec.truncated
     events = [
-        decode(ChannelEvent, data) for _t, _s, _ns, data in rec.iter([keys.channel_event(run_id)])
+        decode(ChannelEvent, data)
+        for _t, _s, _ns, data in rec.iter([keys.topic(keys.channel_event(run_id))])
     ]
     loop = [lp.name for lp in sc.load(SCENARIO).loops].index(IMPAIRED.split("/")[1])
     stamp = {}
     grants: dict[int, set[int]] = collections.defaultdict(set)
-    for _t, _s, _ns, data in rec.iter([keys.tick(run_id)]):
+    for _t, _s, _ns, data in rec.iter([keys.topic(keys.tick(run_id))]):
         tk = decode(Tick, data)
         stamp[tk.t] = tk.stamp_ns
         for i in tk.granted:

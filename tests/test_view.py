@@ -70,7 +70,7 @@ def raw(path: Path) -> dict:
         for schema, channel, message in reader.iter_messages(log_time_order=True):
             msg = decode(schema.name, message.data)
             out["ordered"].append((channel.topic, msg, message.log_time))
-            kind, loop = keys.parse(channel.topic)[1:]
+            kind, loop = keys.parse_topic(channel.topic)[1:]
             if kind == "state":
                 out["states"][loop].append(msg)
             elif kind == "reply":
@@ -98,7 +98,7 @@ def rows_and_timelines(path: Path) -> tuple[Counter, dict[str, set[str]]]:
 
 def expected_rows(r: dict) -> Counter:
     """Rows per entity the view must write, from the raw messages."""
-    p = Paths("ncs/sim")
+    p = Paths("")
     want: Counter[str] = Counter()
     for i, name in enumerate(r["names"]):
         sts = r["states"][name]
@@ -135,7 +135,7 @@ def test_rrd_holds_entities_timelines_and_rows(sim_run, rrd):
     for entity in want:
         assert timelines[entity] == {"tick", "wall_time"}, entity
     for name in r["names"]:  # one row per tick per loop
-        assert rows[f"ncs/sim/loop/{name}/state/x"] == TICKS
+        assert rows[f"loop/{name}/state/x"] == TICKS
     kinds = {e.kind for e in r["events"]}
     assert {ChannelEventKind.DROP, ChannelEventKind.DELAY} <= kinds
 
@@ -143,7 +143,7 @@ def test_rrd_holds_entities_timelines_and_rows(sim_run, rrd):
 def test_rrd_values_are_the_recorded_ones(sim_run, rrd):
     r = raw(sim_run)
     name = "alg2-perturbed"
-    p = Paths("ncs/sim")
+    p = Paths("")
     got: dict[str, dict[int, list[float]]] = defaultdict(dict)
     for chunk in RrdReader(rrd).stream():
         path = chunk.entity_path.lstrip("/")
@@ -249,7 +249,8 @@ def test_live_logger_takes_bytes_and_ignores_foreign_topics(tmp_path):
     stream.flush()
     stream.disconnect()
     rows, _ = rows_and_timelines(out)
-    assert rows["ncs/r1/loop/a/state/x"] == 1 and rows["ncs/r1/loop/a/state/V"] == 1
+    # stable entity paths: the run id is not in them
+    assert rows["loop/a/state/x"] == 1 and rows["loop/a/state/V"] == 1
 
 
 # --------------------------------------------------------------------------- plot

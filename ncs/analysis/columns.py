@@ -97,9 +97,14 @@ class EventColumns:
     delay_ticks: np.ndarray
     lateness_ns: np.ndarray
     detail: list[str]
+    ticks: list[tuple[int, ...]]  # the ticks one event covers (skipped measurements), or ()
 
     def __len__(self) -> int:
         return len(self.t)
+
+    def covered(self) -> np.ndarray:
+        """How many ticks each event stands for: its ``ticks``, else one."""
+        return np.fromiter((max(1, len(x)) for x in self.ticks), np.int64, len(self.ticks))
 
 
 @dataclass
@@ -136,7 +141,7 @@ class RunData:
     compression: list[str]
     metadata: dict[str, dict[str, str]]
     run_id: str | None
-    prefix: str | None  # "ncs/<run>", the common start of the run's topics
+    prefix: str | None  # the common start of the run's topics: "" (stable), "ncs/<run>" (old)
     scenario: sc.Scenario | None
     run_start: Any | None  # protobuf RunStart
     run_stop: Any | None  # protobuf RunStop
@@ -317,13 +322,13 @@ def _replies(tds: list[TopicData]) -> ReplyColumns:
 
 def _events(tds: list[TopicData]) -> EventColumns:
     rows = [
-        (p.t, ns, p.loop, p.kind, p.delay_ticks, p.lateness_ns, p.detail)
+        (p.t, ns, p.loop, p.kind, p.delay_ticks, p.lateness_ns, p.detail, tuple(p.ticks))
         for td in tds
         for p, ns in _decoded("ncs.v1.ChannelEvent", td, td.log_ns)
     ]
     T = len(rows)
-    cols = list(zip(*rows, strict=True)) if rows else [()] * 7
-    return EventColumns(*(_i64(c, T) for c in cols[:6]), detail=list(cols[6]))
+    cols = list(zip(*rows, strict=True)) if rows else [()] * 8
+    return EventColumns(*(_i64(c, T) for c in cols[:6]), detail=list(cols[6]), ticks=list(cols[7]))
 
 
 def _ticks(tds: list[TopicData]) -> TickColumns:

@@ -55,7 +55,7 @@ key                                meaning
 ``.sequences_sent``                ControllerReply of kind ``SEQUENCE`` (= grants_used)
 ``.dropped``, ``.delayed``         ChannelEvent ``DROP`` / ``DELAY`` of the loop
 ``.stale_sequences``               ChannelEvent ``STALE_SEQUENCE`` of the loop
-``.skipped_measurements``          ChannelEvent ``SKIPPED_MEASUREMENT`` of the loop (real
+``.skipped_measurements``          measurements the loop's SKIPPED_MEASUREMENT events cover (real
                                    time: the controller was behind and answered a newer one)
 ``.diverged_at``                   first tick whose state is not finite (the plant's
                                    ChannelEvent ``DIVERGED``), ``null`` if none
@@ -156,7 +156,9 @@ def loop_summary(
         "dropped": kinds.get(int(ChannelEventKind.DROP), 0),
         "delayed": kinds.get(int(ChannelEventKind.DELAY), 0),
         "stale_sequences": kinds.get(int(ChannelEventKind.STALE_SEQUENCE), 0),
-        "skipped_measurements": kinds.get(int(ChannelEventKind.SKIPPED_MEASUREMENT), 0),
+        "skipped_measurements": int(
+            ev.covered()[mine & (ev.kind == ChannelEventKind.SKIPPED_MEASUREMENT)].sum()
+        ),
         "diverged_at": _diverged_at(ev, mine),
         "underruns": counts.underruns,
         "fallback_zero": counts.fallback_zero,

@@ -72,7 +72,7 @@ def _file_layout(path: str, summary_ok: bool) -> tuple[list[str], dict[str, str]
 
 def _classify(topic: str, schema: str) -> TopicData:
     try:
-        _run, kind, name = keys.parse(topic)
+        _run, kind, name = keys.parse_topic(topic)
     except ProtocolError:
         return TopicData(topic, schema, None, None)
     expected = keys.KIND_SCHEMA.get(kind)
@@ -199,7 +199,7 @@ def read_run(
         )
     start_ns = min((min(td.log_ns) for td in topics.values() if td.log_ns), default=None)
     end_ns = max((max(td.log_ns) for td in topics.values() if td.log_ns), default=None)
-    prefix = f"{keys.ROOT}/{run_id}" if run_id else _common_prefix(topics)
+    prefix = _common_prefix(topics)
     return RunData(
         path=path,
         size_bytes=rec.size_bytes,
@@ -223,5 +223,9 @@ def read_run(
 
 
 def _common_prefix(topics: dict[str, TopicData]) -> str | None:
+    """What the run's topics start with: "" for stable topics (``/loop/a/state``), the
+    ``ncs/<run>`` of a recording made before them, None when it is not one of these."""
+    if any(t.startswith("/") for t in topics):
+        return ""
     parts = {"/".join(t.split("/")[:2]) for t in topics if t.startswith(keys.ROOT + "/")}
     return parts.pop() if len(parts) == 1 else None

@@ -48,7 +48,7 @@ class _SimRecording:
     def close(self) -> None:
         if not self.writer.closed:
             self.writer.write_message(
-                keys.run_stop(self.run_id),
+                keys.topic(keys.run_stop(self.run_id)),
                 RunStop(
                     stamp_ns=time.time_ns(),
                     ticks_done=self.ticks,
@@ -67,7 +67,7 @@ def simulation_writer(path: Path | str, scenario: Scenario, *, ticks: int, run_i
         path, run_metadata(scenario, run_id=run_id, kind="in-process", mode="lockstep", ticks=ticks)
     )
     w.write_message(
-        keys.run_start(run_id),
+        keys.topic(keys.run_start(run_id)),
         RunStart(
             run_id=run_id,
             scenario_path=scenario.path,
@@ -84,6 +84,6 @@ def simulation_writer(path: Path | str, scenario: Scenario, *, ticks: int, run_i
     )
 
     def emit(key: str, msg) -> None:
-        w.write_message(key, msg, getattr(msg, "stamp_ns", 0) or time.time_ns())
+        w.write_message(keys.topic(key), msg, getattr(msg, "stamp_ns", 0) or time.time_ns())
 
     return _SimRecording(w, run_id, ticks), emit

@@ -66,6 +66,7 @@ class LiveLogger:
         self.send_blueprint = send_blueprint
         self._lock = threading.Lock()
         self._paths: Paths | None = None
+        self._run_id: str | None = None
         self._names: list[str] = list(loops or [])
         self._seen: dict[int, str] = {}  # loop index -> name, from the loops' own topics
         self._c: dict[str, float] = {}
@@ -89,12 +90,15 @@ class LiveLogger:
         if not self._names:
             self._names = [lp.name for lp in scenario.loops]
 
-    def _paths_for(self, run_id: str) -> Paths | None:
+    def _paths_for(self, run_id: str | None) -> Paths | None:
+        """The entity paths (stable: no run id in them) for messages of ``run_id``; None for
+        a message of another run than the first one seen."""
         if self._paths is None:
-            self._paths = Paths(f"{keys.ROOT}/{run_id}")
+            self._paths = Paths("")
+            self._run_id = run_id
             for entity, style in _event_styles(self._paths):
                 self.stream.log(entity, style, static=True)
-        return self._paths if self._paths.run_id == run_id else None
+        return self._paths if run_id == self._run_id else None
 
     def _maybe_blueprint(self) -> None:
         if self.send_blueprint and not self._blueprint_sent and self._paths and self._names:
@@ -137,7 +141,7 @@ class LiveLogger:
     def on_message(self, topic: str, msg: Any, log_time_ns: int | None = None) -> None:
         """Log one decoded message published on ``topic``."""
         try:
-            run_id, _kind, loop_name = keys.parse(topic)
+            run_id, _kind, loop_name = keys.parse_topic(topic)
         except NcsError:
             return
         with self._lock:

@@ -29,7 +29,6 @@ from ncs.viz.style import (
     block_bound,
 )
 from ncs.viz.viewer import spawn_viewer
-from schemas import keys
 from schemas import messages as m
 
 if TYPE_CHECKING:  # rerun is imported where it is used: `ncs --help` need not load it
@@ -52,7 +51,7 @@ def log_run(run: RunData, rec: rr.RecordingStream) -> dict[str, int]:
     """Send a whole run to ``rec`` with one ``send_columns`` per entity; rows per entity."""
     import rerun as rr
 
-    paths = Paths(run.prefix or f"{keys.ROOT}/{run.run_id or 'run'}")
+    paths = Paths(run.prefix or "")
     rows: dict[str, int] = {}
 
     def send(entity: str, ticks: np.ndarray, log_ns: np.ndarray, columns: Any) -> None:
@@ -197,7 +196,7 @@ def view_recording(
     t0 = time.perf_counter()
     run = read_run(path)
     t_read = time.perf_counter() - t0
-    paths = Paths(run.prefix or f"{keys.ROOT}/{run.run_id or 'run'}")
+    paths = Paths(run.prefix or "")
     bp = blueprint(paths, list(run.loops))
     rec = recording or rr.RecordingStream(APPLICATION_ID, recording_id=run.run_id or None)
     sinks: list[Any] = []

@@ -73,16 +73,17 @@ def color(index: int) -> tuple[int, int, int]:
 class Paths:
     """Entity paths of a run (the topics plus a suffix); one place for batch and live logging."""
 
-    def __init__(self, prefix: str) -> None:
-        self.prefix = prefix.strip("/")
-        run = self.prefix.split("/")[1] if "/" in self.prefix else self.prefix
-        self.run_id = run
+    def __init__(self, prefix: str = "") -> None:
+        self.prefix = prefix.strip("/")  # "" (stable topics) or "ncs/<run>" (older files)
+
+    def _at(self, *parts: str) -> str:
+        return "/".join(p for p in (self.prefix, *parts) if p)
 
     def state(self, loop: str) -> str:
-        return f"{self.prefix}/loop/{loop}/state"
+        return self._at("loop", loop, "state")
 
     def reply(self, loop: str) -> str:
-        return f"{self.prefix}/loop/{loop}/reply"
+        return self._at("loop", loop, "reply")
 
     def x(self, loop: str) -> str:
         return self.state(loop) + "/x"
@@ -104,14 +105,14 @@ class Paths:
 
     @property
     def tick(self) -> str:
-        return f"{self.prefix}/clock/tick"
+        return self._at("clock", "tick")
 
     def grant(self, loop: str) -> str:
         return f"{self.tick}/{loop}"
 
     @property
     def event(self) -> str:
-        return f"{self.prefix}/channel/event"
+        return self._at("channel", "event")
 
     def event_kind(self, kind: m.ChannelEventKind) -> str:
         return f"{self.event}/{kind.name.lower()}"
