@@ -48,6 +48,7 @@ def node_main(
             net=net_config(args),
             config_file=args.zenoh_config,
             exit_with_parent=args.exit_with_parent,
+            ready_timeout_s=getattr(args, "ready_timeout", 60.0),
         ) as node:
             try:
                 return serve(scenario=scenario, loops=loops, node=node)

@@ -75,6 +75,13 @@ def add_network_flags(p: argparse.ArgumentParser, *, node: bool = True) -> None:
             action="store_true",
             help="stop (as on SIGINT) when the parent process exits; the launcher sets it",
         )
+        p.add_argument(
+            "--ready-timeout",
+            type=float,
+            default=60.0,
+            metavar="S",
+            help="wait this long at most for every node of the run to join (60)",
+        )
     p.add_argument(
         "--zenoh-config",
         metavar="JSON5",

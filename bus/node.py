@@ -100,8 +100,10 @@ class Node:
         net: NetConfig,
         config_file: str | None = None,
         exit_with_parent: bool = False,
+        ready_timeout_s: float = 60.0,
     ) -> None:
         self.role, self.name, self.run_id = role, name, run_id
+        self.ready_timeout_s = ready_timeout_s  # the longest join waits for the others
         self.node = f"{role}/{name}" if name else role
         self.net, self.config_file = net, config_file
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -363,7 +365,10 @@ class Node:
         self._keep.append(tok)
 
     def join(
-        self, scenario: sc.Scenario, names: list[str] | None = None, timeout_s: float = 60.0
+        self,
+        scenario: sc.Scenario,
+        names: list[str] | None = None,
+        timeout_s: float | None = None,
     ) -> None:
         """Declare ``names`` (default: this node) alive, wait until every node of the run is
         alive here, then declare them ready (``alive/ready/<name>``).
@@ -374,6 +379,7 @@ class Node:
         The scheduler starts tick 0 only when all are ready. Subscribe before joining.
         """
         names = names or [self.node]
+        timeout_s = self.ready_timeout_s if timeout_s is None else timeout_s
         for n in names:
             self.token(n)
         need = run_nodes(scenario)

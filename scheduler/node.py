@@ -415,7 +415,6 @@ def main(argv: list[str] | None = None) -> int:
         default=0.5,
         help="real time: replies are due this fraction of a period after the tick",
     )
-    p.add_argument("--ready-timeout", type=float, default=60.0, metavar="S")
     p.add_argument(
         "--reply-timeout",
         type=float,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shlex
 import signal
 import sys
 from pathlib import Path
@@ -14,6 +15,7 @@ from ncs.commands.common import load_scenario
 from ncs.launch.forkserver import stop_forkserver
 from ncs.launch.launcher import launch
 from ncs.viz.viewer import has_display, no_display_error
+from schemas import scenario as sc
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +55,16 @@ def register(sub) -> None:
     )
     p.add_argument("--no-progress", action="store_true")
     p.add_argument(
+        "--external",
+        action="append",
+        default=[],
+        metavar="NODE",
+        help="a node you start yourself (another host, a device, another implementation: "
+        "docs/protocol.md): plant:LOOP, controller:LOOP, scheduler or recorder; the "
+        "launcher starts the others, prints the command line for it and waits (600 s) for "
+        "it to join (repeatable)",
+    )
+    p.add_argument(
         "--keep-logs",
         action="store_true",
         help="keep the node logs of a run that succeeded (a failed run keeps them always)",
@@ -73,6 +85,24 @@ def register(sub) -> None:
         "change the loops' timing",
     )
     p.set_defaults(func=cmd_run)
+
+
+def _started(scenario: sc.Scenario, kids, logdir: Path) -> None:
+    own = [k.name for k in kids if not k.external]
+    print(
+        f"ncs run: {len(scenario.loops)} loops, {len(own)} processes ({', '.join(own)}); "
+        f"logs in {logdir}",
+        file=sys.stderr,
+        flush=True,
+    )
+    for k in kids:
+        if k.external:
+            print(
+                f"ncs run: waiting for {k.name}: start it (on any host that reaches the hub) "
+                f"with:\n    {shlex.join(k.argv)}",
+                file=sys.stderr,
+                flush=True,
+            )
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -108,14 +138,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             show_progress=not args.no_progress,
             keep_logs=args.keep_logs,
             max_lead=args.max_lead,
+            external=args.external,
             rerun=rerun,
             hub_mode=args.hub,
-            on_start=lambda kids, logdir: print(
-                f"ncs run: {len(scenario.loops)} loops, {len(kids)} processes "
-                f"({', '.join(k.name for k in kids)}); logs in {logdir}",
-                file=sys.stderr,
-                flush=True,
-            ),
+            on_start=lambda kids, logdir: _started(scenario, kids, logdir),
         )
     finally:
         signal.signal(signal.SIGTERM, previous)

@@ -30,7 +30,7 @@ import subprocess
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -46,6 +46,7 @@ from schemas.messages import NodeState, NodeStatus, RunStart, RunStop, decode
 log = logging.getLogger(__name__)
 
 STOP_GRACE_S = 10.0  # after SIGINT: this long to finish, then SIGKILL
+EXTERNAL_READY_S = 600.0  # with external nodes: the others wait this long for them to join
 LEAVE_S = 2.5  # after a node died: the others' time to report and leave on their own
 END_S = 30.0  # after the scheduler ended: the others' time to finish (recorder included)
 
@@ -136,6 +137,8 @@ def launch(
     rerun: str | None = None,
     keep_logs: bool = False,
     max_lead: int | None = None,
+    external: Sequence[str] = (),
+    ready_timeout_s: float | None = None,
     on_start: Callable[[list[Child], Path], None] | None = None,
 ) -> RunReport:
     """Run ``scenario`` as processes; ``port``: the hub's port on 127.0.0.1 (default: free)."""
@@ -161,7 +164,10 @@ def launch(
         zenoh_config=zenoh_config,
         rerun=rerun,
         max_lead=max_lead,
+        external=external,
+        ready_timeout_s=ready_timeout_s or (EXTERNAL_READY_S if external else None),
     )
+    own = [k for k in kids if not k.external]
     child_env = dict(env or {}, NCS_PARENT_PID=str(os.getpid()))
     if on_start is not None:
         on_start(kids, logdir)
@@ -169,7 +175,7 @@ def launch(
     with session:
         watch = _Watch(session, run_id, ticks, show_progress)
         try:
-            for k in kids:
+            for k in own:
                 k.err_path = logdir / (k.name.replace("/", "_") + ".log")
                 module, argv = k.module_argv()
                 k.proc = NodeProcess(
@@ -180,18 +186,18 @@ def launch(
                     title=[*k.argv, "--exit-with-parent"],
                 )
                 k.started_ns = time.monotonic_ns()
-            rc, message = _supervise(kids, timeout_s=timeout_s, out=out)
+            rc, message = _supervise(own, timeout_s=timeout_s, out=out)
         except KeyboardInterrupt as exc:
             why = str(exc) or "Ctrl-C"
             rc, message = EXIT_INTERRUPTED, f"interrupted ({why}): run stopped, recording finalised"
-            _stop_all(kids, first=("scheduler",))
+            _stop_all(own, first=("scheduler",))
         finally:
-            _stop_all(kids)
+            _stop_all(own)
             watch.close()
     wall = time.monotonic() - t_start
     startup = (watch.started_at - t_start) if watch.started_at else wall
     ticking = (watch.stop_ns - watch.start_ns) / 1e9 if watch.start_ns and watch.stop_ns else 0.0
-    codes = {k.name: (k.proc.returncode if k.proc else -1) for k in kids}
+    codes = {k.name: (k.proc.returncode if k.proc else -1) for k in own}
     if rc == EXIT_OK and not out.exists():
         rc, message = EXIT_FAILED, f"recorder wrote no file {out}"
     kept = None
@@ -271,7 +277,7 @@ def _supervise(kids: list[Child], *, timeout_s: float, out: Path | None = None) 
     stopped; when the scheduler has ended, the others get END_S to finish."""
     deadline = time.monotonic() + timeout_s
     by_name = {k.name: k for k in kids}
-    sched = by_name["scheduler"].proc
+    sched = by_name["scheduler"].proc if "scheduler" in by_name else None  # else external
     failed: dict[str, float] = {}  # name -> when its failure was first seen
     ended_at: float | None = None
     while True:
@@ -289,7 +295,7 @@ def _supervise(kids: list[Child], *, timeout_s: float, out: Path | None = None) 
             _stop_all(kids, first=("scheduler",))
             who = _blame(kids, failed)
             tail = by_name[who].tail()
-            if who != "scheduler":
+            if who != "scheduler" and sched is not None:
                 tail += "\n--- scheduler ---\n" + by_name["scheduler"].tail(5)
             return EXIT_FAILED, (
                 f"process {who} failed (exit {_code(by_name[who])}); the run was "
@@ -297,7 +303,7 @@ def _supervise(kids: list[Child], *, timeout_s: float, out: Path | None = None) 
             )
         if not running:
             return EXIT_OK, ""
-        if sched.poll() == 0:
+        if sched is not None and sched.poll() == 0:
             ended_at = ended_at or now
             if now - ended_at > END_S:
                 names = ", ".join(k.name for k in running)
