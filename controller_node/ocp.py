@@ -32,6 +32,7 @@ a solve declared infeasible. ``bench/solvers.py`` measures all of this.
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -46,6 +47,8 @@ from schemas.messages import SolveStatus
 
 TERMINAL_WEIGHT = 1e-3
 FEAS_TOL = 1e-7  # constraint violation accepted as feasible
+
+log = logging.getLogger(__name__)
 
 _SQP_OPTS = {
     "qpsol": "qrqp",
@@ -227,7 +230,7 @@ class Ocp:
         used, iters, ev = "sqp", 0, None
         if self._sqp is not None:
             r = self._sqp(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
-            st = self._sqp.stats()
+            st = _stats(self._sqp)
             iters = int(st.get("iter_count", 0))
             ev = self._evaluate(r, p, bound)
             # SQP may stall *at* the optimum short of tol_du ("search direction too small"):
@@ -238,7 +241,7 @@ class Ocp:
         if not success:
             used = "ipopt" if self._sqp is None else "sqp+ipopt"
             r = self._ipopt(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
-            st = self._ipopt.stats()
+            st = _stats(self._ipopt)
             iters += int(st.get("iter_count", 0))
             ev = self._evaluate(r, p, bound)
             # IPOPT too may stop at the optimum short of its tolerance: same rule as for SQP
@@ -293,6 +296,9 @@ class Ocp:
         cost -= self._penalty * s
         slack = -(g[-1] + s) if self.contraction else math.inf
         feasible = bool(np.isfinite(w).all() and np.isfinite(g).all())
+        if feasible:  # qrqp has returned points outside the box as solved: no solution
+            tol_u = FEAS_TOL * np.maximum(1.0, np.abs(w[:nu]))
+            feasible = bool(np.all(np.abs(w[:nu] - u.reshape(-1)) <= tol_u))
         if feasible and self.contraction and not self.soft:
             feasible = slack >= -self._tol(bound)
         if feasible and self.state_bounds:
@@ -318,6 +324,16 @@ class Ocp:
             k = min(uw.size, self.m * self.H)
             w0[:k] = uw[:k]
         return np.clip(w0, self._lbw, self._ubw)
+
+
+def _stats(solver: NumericFunction) -> dict:
+    """The solver's statistics; a failed solve when CasADi cannot produce them (sqpmethod
+    stopping at iteration 0 raised "basic_string: construction from null is not valid")."""
+    try:
+        return solver.stats()
+    except RuntimeError as exc:
+        log.debug("no statistics from %s: %s", solver.function.name(), exc)
+        return {"success": False, "return_status": "no statistics", "iter_count": 0}
 
 
 def _is_sx(f: ca.Function) -> bool:

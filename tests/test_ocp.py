@@ -203,3 +203,39 @@ def test_a_diverged_state_fails_at_once_without_calling_the_solver(x0, capfd):
     assert "CasADi" not in "".join(capfd.readouterr())
     # the same call from a normal state still solves
     assert ocp.solve(X0, bound=10.0).ok
+
+
+# ----------------------------------------------------------------------------- solver failures
+
+
+def test_sqp_rejects_a_qp_point_outside_the_input_box():
+    """sqpmethod + qrqp stopped ("search direction too small") at u_0 = -3.98 with the box
+    [-3, 3] on this problem; clipped, that point was accepted as optimal, 41 below the true
+    optimum's cost. It is no solution now: IPOPT re-solves."""
+    kw = dict(contraction=True, u_min=[-3.0], u_max=[3.0])
+    xi = np.array([-8.0, 6.0, 0.0])
+    bound = float(xi @ P @ xi)
+    sol = make_ocp(6, **kw).solve(xi, bound=bound)
+    ref = make_ocp(6, solver="ipopt", **kw).solve(xi, bound=bound)
+    assert sol.solver == "sqp+ipopt" and sol.status == ref.status == SolveStatus.OPTIMAL
+    np.testing.assert_allclose(sol.u, ref.u, atol=1e-12)
+    assert sol.cost == pytest.approx(287.537075, rel=1e-8)
+
+
+def test_sqp_without_statistics_is_a_failed_solve_not_a_crash():
+    """On this two-input model sqpmethod stops at iteration 0 and its ``stats()`` raises
+    RuntimeError ("basic_string: construction from null is not valid"), which crashed the
+    solve; now it is an SQP failure and IPOPT re-solves."""
+    A2 = np.array([[0.71, 1.49], [-0.476, 0.047]])
+    B2 = np.array([[0.393, -1.455], [0.117, -0.09]])
+    P2 = np.array([[0.761, -0.264], [-0.264, 0.901]])
+    x, u, t = ca.SX.sym("x", 2), ca.SX.sym("u", 2), ca.SX.sym("t")
+    g = ca.Function("g", [x, u, t], [ca.mtimes(ca.DM(A2), x) + ca.mtimes(ca.DM(B2), u)])
+    V = ca.Function("V", [x], [ca.bilin(ca.DM(P2), x, x)])
+    kw = dict(g=g, V=V, n=2, m=2, H=5, contraction=True, u_min=[-3.0] * 2, u_max=[3.0] * 2)
+    xi = np.array([-0.21, 1.272])
+    bound = 0.5 * float(xi @ P2 @ xi)
+    sol = Ocp(**kw).solve(xi, bound=bound)
+    ref = Ocp(solver="ipopt", **kw).solve(xi, bound=bound)
+    assert sol.solver == "sqp+ipopt" and sol.status == ref.status == SolveStatus.OPTIMAL
+    np.testing.assert_allclose(sol.u, ref.u, atol=1e-12)
