@@ -195,9 +195,9 @@ class Ocp:
             "g": ca.vertcat(*g_con) if g_con else sym(0, 1),
         }
         tag = "".join(c if c.isalnum() else "_" for c in self.problem)
+        self._nlp, self._tag = nlp, tag
         # called through NumericFunction: CasADi's own argument conversion was ~140 us of
         # a ~190 us SQP solve of the paper's OCP
-        self._ipopt = NumericFunction(ca.nlpsol(f"{tag}_ipopt", "ipopt", nlp, _IPOPT_OPTS))
         self._sqp = (
             NumericFunction(ca.nlpsol(f"{tag}_sqp", "sqpmethod", nlp, _SQP_OPTS))
             if solver == "sqp"
@@ -212,6 +212,12 @@ class Ocp:
                 ["x", "vH", "cost"],
             )
         )
+
+    @functools.cached_property
+    def _ipopt(self) -> NumericFunction:
+        """Built on first use: the reference solver, and the fallback SQP rarely needs
+        (~3 ms to build and 3.4 MiB of RSS for the plugin)."""
+        return NumericFunction(ca.nlpsol(f"{self._tag}_ipopt", "ipopt", self._nlp, _IPOPT_OPTS))
 
     def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
         """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
