@@ -24,9 +24,23 @@ the default, with ``convexify_strategy = "eigen-clip"``: "regularize" turned
 the Newton steps on this problem into short gradient-like steps, so SQP hit
 its iteration limit (cold starts from ``u = 0`` of the open-loop unstable
 plant above all). With eigen-clip a feasible solve takes one or two SQP
-iterations, cold or warm. When SQP does not succeed, the same problem is
-re-solved with IPOPT, whose infeasibility detection is reliable; only then is
-a solve declared infeasible. ``bench/solvers.py`` measures all of this.
+iterations, cold or warm.
+
+Infeasibility of the contraction is decided by a problem of its own: a start
+that meets the contraction (and any state box) is a feasibility witness;
+without one a phase-1 SQP, ``min V(x_H)`` under the boxes and warm started
+like the main solve, runs first, and a minimum above the bound is declared
+infeasible at once (for a nonconvex model that is a local verdict). IPOPT
+re-solves only what SQP fails on although the phase-1 found a feasible point
+(or gave no verdict). ``solver="ipopt"`` is the reference (IPOPT alone, tol
+1e-10), for tests and ``--solver ipopt``; ``method="sqp-ipopt"`` is the path
+before the phase-1 problem (SQP, then IPOPT on every failure), kept for
+``bench/solvers.py``. IPOPT is built on first use.
+
+``OcpSolution.solver`` says what produced the result: ``"sqp"``,
+``"sqp-phase1"`` (infeasible, decided by the phase-1 SQP; ``u`` minimises
+``V(x_H)``), ``"sqp+ipopt"`` (IPOPT after a failed SQP), ``"ipopt"``,
+``"none"`` (a diverged state).
 """
 
 from __future__ import annotations
@@ -47,6 +61,7 @@ from schemas.messages import SolveStatus
 
 TERMINAL_WEIGHT = 1e-3
 FEAS_TOL = 1e-7  # constraint violation accepted as feasible
+METHODS = ("auto", "sqp-ipopt")
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +130,9 @@ class Ocp:
 
     ``contraction``: OCP-1 / OCP-2_h (True) or OCP-3 (False). ``soft``: the
     contraction constraint gets a slack ``s >= 0`` with cost ``penalty * s``.
-    ``solver``: "sqp" (default, IPOPT fallback) or "ipopt" (reference).
+    ``solver``: "sqp" (default) or "ipopt" (reference). ``method`` (with "sqp"):
+    "auto" (default) or "sqp-ipopt" (the old path); see the module docstring.
+    ``path`` says which one this problem takes.
     """
 
     def __init__(
@@ -135,23 +152,57 @@ class Ocp:
         penalty: float = 1e4,
         solver: str = "sqp",
         name: str | None = None,
+        method: str = "auto",
     ) -> None:
         if H < 1:
             raise SolverError(f"horizon must be >= 1, got {H}")
         if solver not in ("sqp", "ipopt"):
             raise SolverError(f"unknown solver {solver!r} (use 'sqp' or 'ipopt')")
+        if method not in METHODS:
+            raise SolverError(f"unknown method {method!r} (use one of {', '.join(METHODS)})")
         self.n, self.m, self.H = n, m, H
         self.contraction, self.soft = contraction, soft and contraction
         self._penalty = penalty
         self.problem = name or (f"OCP-2_{H}" if contraction else "OCP-3")
         self.solver_name = solver
+        self.method = method
         inf = math.inf
         u_min = np.full(m, -inf) if u_min is None else np.asarray(u_min, float)
         u_max = np.full(m, inf) if u_max is None else np.asarray(u_max, float)
         x_min = np.full(n, -inf) if x_min is None else np.asarray(x_min, float)
         x_max = np.full(n, inf) if x_max is None else np.asarray(x_max, float)
         self.state_bounds = bool(np.isfinite(x_min).any() or np.isfinite(x_max).any())
+        self._g, self._V = g, V
+        self._bounds = (u_min, u_max, x_min, x_max)
+        self.path = "ipopt" if solver == "ipopt" else "nlp" if method == "auto" else method
+        # the solvers of the path are built now, so that the first solve is not the slow one
+        self._nlp  # noqa: B018
+        if self.path != "ipopt":
+            self._sqp  # noqa: B018
+            if self.path == "nlp" and self.contraction and not self.soft:
+                self._phase1  # noqa: B018
 
+    def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
+        """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
+
+        ``warm``: an initial guess for ``u`` (H, m) or None for a cold start (u = 0).
+        """
+        xi = np.asarray(xi, float).reshape(-1)
+        t_start = time.perf_counter_ns()
+        # x'x in Python floats: overflow gives inf without numpy's warning machinery (a
+        # third of the cost), and the check runs on every solve
+        if not math.isfinite(sum(v * v for v in xi.tolist())):
+            # a diverged state (inf, nan, or |x| past ~1e154, where V overflows): no solver
+            # can do anything with it, and CasADi would log a warning per function call
+            return self._failed(xi, bound, t, t_start)
+        return self._solve_nlp(np.concatenate([xi, [bound, float(t)]]), bound, warm, t_start)
+
+    @functools.cached_property
+    def _nlp(self) -> dict:
+        """The single-shooting NLP, its phase-1 twin and their bounds (solvers built apart)."""
+        n, m, H, g, V = self.n, self.m, self.H, self._g, self._V
+        u_min, u_max, x_min, x_max = self._bounds
+        inf = math.inf
         sym = ca.SX if _is_sx(g) and _is_sx(V) else ca.MX
         U = sym.sym("u", m, H)
         p = sym.sym("p", n + 2)  # [xi, bound, t]
@@ -172,13 +223,14 @@ class Ocp:
             g_con.append(ca.vertcat(*xs[1:]))
             lbg.append(np.tile(x_min, H))
             ubg.append(np.tile(x_max, H))
+        n_state_con = len(g_con)
         if self.contraction:
             if self.soft:
                 s = sym.sym("s")
                 w.append(s)
                 lbw.append([0.0])
                 ubw.append([inf])
-                cost += penalty * s
+                cost += self._penalty * s
                 g_con.append(vH - bound - s)
             else:
                 g_con.append(vH - bound)
@@ -188,21 +240,9 @@ class Ocp:
         self._lbw, self._ubw = np.concatenate(lbw), np.concatenate(ubw)
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
-        nlp = {
-            "x": ca.vertcat(*w),
-            "p": p,
-            "f": cost,
-            "g": ca.vertcat(*g_con) if g_con else sym(0, 1),
-        }
         tag = "".join(c if c.isalnum() else "_" for c in self.problem)
-        self._nlp, self._tag = nlp, tag
         # called through NumericFunction: CasADi's own argument conversion was ~140 us of
         # a ~190 us SQP solve of the paper's OCP
-        self._sqp = (
-            NumericFunction(ca.nlpsol(f"{tag}_sqp", "sqpmethod", nlp, _SQP_OPTS))
-            if solver == "sqp"
-            else None
-        )
         self._traj = NumericFunction(
             ca.Function(
                 f"{tag}_traj",
@@ -212,40 +252,64 @@ class Ocp:
                 ["x", "vH", "cost"],
             )
         )
+        return {
+            "tag": tag,
+            "main": {
+                "x": ca.vertcat(*w),
+                "p": p,
+                "f": cost,
+                "g": ca.vertcat(*g_con) if g_con else sym(0, 1),
+            },
+            "phase1": {
+                "x": ca.vec(U),
+                "p": p,
+                "f": vH,
+                "g": ca.vertcat(*g_con[:n_state_con]) if n_state_con else sym(0, 1),
+            },
+        }
+
+    @functools.cached_property
+    def _sqp(self) -> NumericFunction:
+        nlp = self._nlp
+        return NumericFunction(ca.nlpsol(f"{nlp['tag']}_sqp", "sqpmethod", nlp["main"], _SQP_OPTS))
 
     @functools.cached_property
     def _ipopt(self) -> NumericFunction:
         """Built on first use: the reference solver, and the fallback SQP rarely needs
         (~3 ms to build and 3.4 MiB of RSS for the plugin)."""
-        return NumericFunction(ca.nlpsol(f"{self._tag}_ipopt", "ipopt", self._nlp, _IPOPT_OPTS))
+        nlp = self._nlp
+        return NumericFunction(ca.nlpsol(f"{nlp['tag']}_ipopt", "ipopt", nlp["main"], _IPOPT_OPTS))
 
-    def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
-        """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
+    @functools.cached_property
+    def _phase1(self) -> NumericFunction:
+        nlp = self._nlp
+        return NumericFunction(
+            ca.nlpsol(f"{nlp['tag']}_phase1", "sqpmethod", nlp["phase1"], _SQP_OPTS)
+        )
 
-        ``warm``: an initial guess for ``u`` (H, m) or None for a cold start (u = 0).
-        """
-        p = np.concatenate([np.asarray(xi, float).reshape(-1), [bound, float(t)]])
-        t_start = time.perf_counter_ns()
-        # x'x in Python floats: overflow gives inf without numpy's warning machinery (a
-        # third of the cost), and the check runs on every solve
-        if not math.isfinite(sum(v * v for v in p[: self.n].tolist())):
-            # a diverged state (inf, nan, or |x| past ~1e154, where V overflows): no solver
-            # can do anything with it, and CasADi would log a warning per function call
-            return self._failed(p, t_start)
+    def _solve_nlp(self, p: np.ndarray, bound: float, warm, t_start: int) -> OcpSolution:
+        self._nlp  # noqa: B018 - the bounds below are set when it is built
         w0 = self._initial(warm)
-        used, iters, ev = "sqp", 0, None
-        if self._sqp is not None:
-            r = self._sqp(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
+        used, iters, ev, success = "sqp", 0, None, False
+        if self.path == "nlp" and self.contraction and not self.soft:
+            decided = self._decide(w0, p, bound, t_start)
+            if isinstance(decided, OcpSolution):
+                return decided
+            starts, iters = decided
+        else:
+            starts = [w0] if self.solver_name == "sqp" else []
+        for w in starts:
+            r = self._sqp(w, p, self._lbw, self._ubw, self._lbg, self._ubg)
             st = _stats(self._sqp)
-            iters = int(st.get("iter_count", 0))
+            iters += int(st.get("iter_count", 0))
             ev = self._evaluate(r, p, bound)
             # SQP may stall *at* the optimum short of tol_du ("search direction too small"):
             # such a point is accepted only if it passes the primal feasibility check.
             success = (bool(st["success"]) or st["return_status"] == _STALLED) and ev.feasible
-        else:
-            success = False
+            if success:
+                break
         if not success:
-            used = "ipopt" if self._sqp is None else "sqp+ipopt"
+            used = "ipopt" if self.solver_name == "ipopt" else "sqp+ipopt"
             r = self._ipopt(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
             st = _stats(self._ipopt)
             iters += int(st.get("iter_count", 0))
@@ -273,7 +337,61 @@ class Ocp:
             trajectory=self._states(p),
         )
 
-    def _failed(self, p: np.ndarray, t_start: int) -> OcpSolution:
+    def _decide(self, w0: np.ndarray, p: np.ndarray, bound: float, t_start: int):
+        """The phase-1 step of the general path: the SQP starts to try, with the phase-1
+        iterations, or the infeasible solution when the phase-1 minimum exceeds the bound.
+
+        A start that meets the contraction (and any state box) is a witness: no phase-1.
+        """
+        tol = self._tol(bound)
+        nu = self.m * self.H
+        if self._witness(w0[:nu], p, bound + tol):
+            return [w0], 0
+        r = self._phase1(w0[:nu], p, self._lbw[:nu], self._ubw[:nu], *self._state_g())
+        st = _stats(self._phase1)
+        iters = int(st.get("iter_count", 0))
+        w1 = np.asarray(r["x"], float).reshape(-1)
+        u1 = np.clip(w1, self._lbw[:nu], self._ubw[:nu])
+        x1, v_min, cost = self._traj(u1, p).values()
+        converged = bool(st["success"]) or st["return_status"] == _STALLED
+        in_box = bool(np.all(np.abs(w1 - u1) <= FEAS_TOL * np.maximum(1.0, np.abs(w1))))
+        if not (converged and in_box and np.isfinite(x1).all() and self._in_state_box(x1)):
+            return [w0], iters  # no verdict: the main solve (and IPOPT) decide, as before
+        v_min, cost = float(v_min[0]), float(cost[0])
+        if v_min <= bound + tol:
+            start = w0.copy()
+            start[:nu] = u1
+            return [w0, start], iters
+        return OcpSolution(
+            u=u1.reshape(self.H, self.m),
+            cost=cost,
+            status=SolveStatus.INFEASIBLE_TAIL,
+            iterations=iters,
+            solve_time_ns=time.perf_counter_ns() - t_start,
+            slack=bound - v_min,
+            problem=self.problem,
+            solver="sqp-phase1",
+            trajectory=self._states(p),
+        )
+
+    def _witness(self, u: np.ndarray, p: np.ndarray, limit: float) -> bool:
+        x, vH, _ = self._traj(u, p).values()
+        return bool(vH[0] <= limit and np.isfinite(x).all() and self._in_state_box(x))
+
+    def _state_g(self) -> tuple[np.ndarray, np.ndarray]:
+        k = self.n * self.H if self.state_bounds else 0
+        return self._lbg[:k], self._ubg[:k]
+
+    def _in_state_box(self, x_flat: np.ndarray) -> bool:
+        """Whether the predicted ``x_1 .. x_H`` (the traj output, column-major) are in the box."""
+        if not self.state_bounds:
+            return True
+        xs = x_flat.reshape((self.H + 1, self.n), order="F")[1:].reshape(-1)
+        lo, hi = self._state_g()
+        tol = FEAS_TOL * np.maximum(1.0, np.abs(xs))
+        return bool(((xs >= lo - tol) & (xs <= hi + tol)).all())
+
+    def _failed(self, xi: np.ndarray, bound: float, t: int, t_start: int) -> OcpSolution:
         return OcpSolution(
             u=np.full((self.H, self.m), np.nan),
             cost=math.nan,
@@ -283,7 +401,7 @@ class Ocp:
             slack=-math.inf if self.contraction else math.inf,
             problem=self.problem,
             solver="none",
-            trajectory=self._states(p),
+            trajectory=lambda u: np.full((self.H + 1, self.n), np.nan),
         )
 
     def _evaluate(self, r, p: np.ndarray, bound: float) -> _Point:

@@ -95,6 +95,31 @@ def test_infeasible_contraction_is_a_status_not_an_exception():
     assert sol.slack < 0
 
 
+def test_infeasibility_is_decided_by_the_phase1_least_squares():
+    """min_u V(x_2) from X0 in closed form (least squares on the reachable part): the
+    verdict is that value against the bound, with u its minimiser, and no IPOPT."""
+    ocp = make_ocp(2, contraction=True)
+    sol = ocp.solve(X0, bound=0.0)
+    L = np.linalg.cholesky(P)
+    C = np.hstack([A @ B, B])
+    r = L.T @ np.linalg.matrix_power(A, 2) @ X0
+    u = np.linalg.lstsq(L.T @ C, -r, rcond=None)[0]
+    v_min = float(np.sum((r + L.T @ C @ u) ** 2))
+    assert sol.status == SolveStatus.INFEASIBLE_TAIL and sol.solver == "sqp-phase1"
+    assert sol.slack == pytest.approx(-v_min, rel=1e-7)
+    x2 = sol.x[-1]
+    assert x2 @ P @ x2 == pytest.approx(v_min, rel=1e-7)
+    assert "_ipopt" not in ocp.__dict__  # never built
+    # just above the least V(x_2) the problem is feasible
+    ok = ocp.solve(X0, bound=1.001 * v_min)
+    assert ok.status == SolveStatus.OPTIMAL and ok.slack >= -1e-7
+
+
+def test_the_old_path_asks_ipopt_to_conclude_infeasibility():
+    sol = make_ocp(2, contraction=True, method="sqp-ipopt").solve(X0, bound=0.0)
+    assert sol.status == SolveStatus.INFEASIBLE_TAIL and sol.solver == "sqp+ipopt"
+
+
 def test_soft_contraction_reports_violation():
     sol = make_ocp(2, contraction=True, soft=True, penalty=1e3).solve(X0, bound=0.0)
     assert sol.status == SolveStatus.INFEASIBLE_SOFT and np.isfinite(sol.u).all()
@@ -203,6 +228,69 @@ def test_a_diverged_state_fails_at_once_without_calling_the_solver(x0, capfd):
     assert "CasADi" not in "".join(capfd.readouterr())
     # the same call from a normal state still solves
     assert ocp.solve(X0, bound=10.0).ok
+
+
+# ----------------------------------------------------------------------------- general path
+
+PENDULUM = ["x0 + 0.1*x1", "x1 + 0.1*(9.81*sin(x0) - 0.2*x1 + u0)"]
+V_PENDULUM = "2*x0^2 + x0*x1 + 0.5*x1^2"
+
+
+def pendulum_ocp(H, **kw):
+    from plant_node.expr_casadi import compile_scalar, compile_vector
+
+    g = compile_vector(PENDULUM, x_dim=2, u_dim=1, name="pendulum")
+    V = compile_scalar(V_PENDULUM, x_dim=2, name="V")
+    return Ocp(g=g, V=V, n=2, m=1, H=H, contraction=True, u_min=[-1.0], u_max=[1.0], **kw)
+
+
+def V_pend(x) -> float:
+    return 2 * x[0] ** 2 + x[0] * x[1] + 0.5 * x[1] ** 2
+
+
+def test_nonlinear_infeasibility_is_decided_by_the_phase1_sqp():
+    """One step from (0.4, 0) with |u| <= 1: x1 = (0.4, 0.1 (9.81 sin 0.4 + u)), and V(x1)
+    increases in u on the box, so its least value is at u = -1 (above the bound 0.16)."""
+    ocp = pendulum_ocp(1)
+    assert ocp.path == "nlp"
+    xi = np.array([0.4, 0.0])
+    sol = ocp.solve(xi, bound=0.5 * V_pend(xi))
+    v_min = V_pend([0.4, 0.1 * (9.81 * math.sin(0.4) - 1.0)])
+    assert sol.status == SolveStatus.INFEASIBLE_TAIL and sol.solver == "sqp-phase1"
+    np.testing.assert_allclose(sol.u, [[-1.0]], atol=1e-9)
+    assert sol.slack == pytest.approx(0.5 * V_pend(xi) - v_min, rel=1e-9)
+    assert "_ipopt" not in ocp.__dict__
+
+
+def test_nonlinear_feasible_solves_agree_with_ipopt():
+    """Same status, cost to 1e-8 and inputs to 1e-4: the last input's curvature is only
+    TERMINAL_WEIGHT, so a cost 4e-10 above the optimum moved it by 2.5e-5 (SQP stopped on
+    its bound, IPOPT 2.5e-5 inside; elsewhere IPOPT stopped 8e-5 inside a bound)."""
+    ref = pendulum_ocp(3, solver="ipopt")
+    ocp = pendulum_ocp(3)
+    rng = np.random.default_rng(2)
+    seen = set()
+    for _ in range(40):
+        xi = rng.uniform(-0.5, 0.5, size=2)
+        bound = rng.uniform(0.05, 0.9) * V_pend(xi)
+        a, b = ocp.solve(xi, bound=bound), ref.solve(xi, bound=bound)
+        seen.add(a.solver)
+        assert a.status == b.status
+        if a.ok:
+            np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-4)
+            assert a.cost == pytest.approx(b.cost, rel=1e-8, abs=1e-10)
+    assert seen <= {"sqp", "sqp-phase1"} and "_ipopt" not in ocp.__dict__
+
+
+def test_a_start_that_meets_the_contraction_spares_the_phase1():
+    ocp = pendulum_ocp(3)
+    xi = np.array([-0.2, 0.3])
+    first = ocp.solve(xi, bound=0.8 * V_pend(xi))
+    assert first.ok and "_phase1" in ocp.__dict__  # the cold start u = 0 was no witness
+    del ocp.__dict__["_phase1"]
+    again = ocp.solve(xi, bound=0.8 * V_pend(xi), warm=first.u)
+    assert again.ok and "_phase1" not in ocp.__dict__
+    np.testing.assert_allclose(again.u, first.u, atol=1e-8)
 
 
 # ----------------------------------------------------------------------------- solver failures
