@@ -8,8 +8,9 @@ constraint, ``t`` the tick of ``xi`` (time-varying nominal models see
 
 Formulation: single shooting over the nominal model, one CasADi NLP per
 horizon built once in the constructor and solved many times with parameters
-``p = [xi, bound, t]`` and warm starts. Input boxes are variable bounds;
-state boxes are constraints on the predicted ``x_1 .. x_H``.
+``p = [xi, bound, t]`` and warm starts (for the general path below; the
+condensed path builds its matrices once instead). Input boxes are variable
+bounds; state boxes are constraints on the predicted ``x_1 .. x_H``.
 
 The last input: ``u_{H-1}`` does not appear in the spec's cost, so its
 minimiser is not unique. We add ``TERMINAL_WEIGHT * V(x_H)`` to the cost:
@@ -19,28 +20,30 @@ makes nominal Algorithms 1 and 2 coincide still holds (the tail of an OCP-1
 solution solves OCP-2_h with the same terminal weight). ``tests/test_ocp.py``
 pins this choice.
 
-Solvers: ``sqpmethod`` with the ``qrqp`` QP solver (fast, warm-startable) is
-the default, with ``convexify_strategy = "eigen-clip"``: "regularize" turned
-the Newton steps on this problem into short gradient-like steps, so SQP hit
-its iteration limit (cold starts from ``u = 0`` of the open-loop unstable
-plant above all). With eigen-clip a feasible solve takes one or two SQP
-iterations, cold or warm.
+Solvers. ``solver="sqp"`` (the default) picks a path per problem:
 
-Infeasibility of the contraction is decided by a problem of its own: a start
-that meets the contraction (and any state box) is a feasibility witness;
-without one a phase-1 SQP, ``min V(x_H)`` under the boxes and warm started
-like the main solve, runs first, and a minimum above the bound is declared
-infeasible at once (for a nonconvex model that is a local verdict). IPOPT
-re-solves only what SQP fails on although the phase-1 found a feasible point
-(or gave no verdict). ``solver="ipopt"`` is the reference (IPOPT alone, tol
-1e-10), for tests and ``--solver ipopt``; ``method="sqp-ipopt"`` is the path
+* linear model, quadratic ``V``, no state box (every shipped scenario's controller):
+  :mod:`controller_node.qcqp`, the condensed convex QCQP solved exactly (the dual of the
+  contraction constraint, an active set over input boxes), its phase-1 least squares
+  deciding infeasibility at once;
+* otherwise the general path: ``sqpmethod`` with the ``qrqp`` QP solver and
+  ``convexify_strategy = "eigen-clip"`` ("regularize" turned the Newton steps into short
+  gradient-like steps, so SQP hit its iteration limit). For the contraction, a start that
+  meets it is a feasibility witness; without one a phase-1 SQP (``min V(x_H)`` under the
+  boxes, warm started like the main solve) runs first, and a minimum above the bound is
+  declared infeasible at once (for a nonconvex model that is a local verdict). IPOPT
+  re-solves only what SQP fails on although the phase-1 found a feasible point.
+
+``solver="ipopt"`` is the reference (IPOPT alone, tol 1e-10), for tests and ``--solver
+ipopt``; ``method="nlp"`` forces the general path, ``method="sqp-ipopt"`` is the path
 before the phase-1 problem (SQP, then IPOPT on every failure), kept for
-``bench/solvers.py``. IPOPT is built on first use.
+``bench/solvers.py``. IPOPT is built on first use, the general path's NLP and SQP
+solvers only for a problem that takes it.
 
-``OcpSolution.solver`` says what produced the result: ``"sqp"``,
-``"sqp-phase1"`` (infeasible, decided by the phase-1 SQP; ``u`` minimises
-``V(x_H)``), ``"sqp+ipopt"`` (IPOPT after a failed SQP), ``"ipopt"``,
-``"none"`` (a diverged state).
+``OcpSolution.solver`` says what produced the result: ``"qcqp"`` (the condensed exact
+solve), ``"qcqp-phase1"`` (infeasible, decided by its phase-1; ``u`` minimises
+``V(x_H)``), ``"sqp"``, ``"sqp-phase1"`` (infeasible, decided by the phase-1 SQP),
+``"sqp+ipopt"`` (IPOPT after a failed SQP), ``"ipopt"``, ``"none"`` (a diverged state).
 """
 
 from __future__ import annotations
@@ -61,7 +64,7 @@ from schemas.messages import SolveStatus
 
 TERMINAL_WEIGHT = 1e-3
 FEAS_TOL = 1e-7  # constraint violation accepted as feasible
-METHODS = ("auto", "sqp-ipopt")
+METHODS = ("auto", "nlp", "sqp-ipopt")
 
 log = logging.getLogger(__name__)
 
@@ -131,8 +134,8 @@ class Ocp:
     ``contraction``: OCP-1 / OCP-2_h (True) or OCP-3 (False). ``soft``: the
     contraction constraint gets a slack ``s >= 0`` with cost ``penalty * s``.
     ``solver``: "sqp" (default) or "ipopt" (reference). ``method`` (with "sqp"):
-    "auto" (default) or "sqp-ipopt" (the old path); see the module docstring.
-    ``path`` says which one this problem takes.
+    "auto" (default), "nlp" (the general path always) or "sqp-ipopt" (the old path);
+    see the module docstring. ``path`` says which one this problem takes.
     """
 
     def __init__(
@@ -174,18 +177,26 @@ class Ocp:
         self.state_bounds = bool(np.isfinite(x_min).any() or np.isfinite(x_max).any())
         self._g, self._V = g, V
         self._bounds = (u_min, u_max, x_min, x_max)
-        self.path = "ipopt" if solver == "ipopt" else "nlp" if method == "auto" else method
-        # the solvers of the path are built now, so that the first solve is not the slow one
-        self._nlp  # noqa: B018
-        if self.path != "ipopt":
-            self._sqp  # noqa: B018
-            if self.path == "nlp" and self.contraction and not self.soft:
-                self._phase1  # noqa: B018
+        self._cq = None
+        if solver == "sqp" and method == "auto" and not self.state_bounds:
+            self._cq = _condensed(g, V, n, m, H, u_min, u_max)
+        if self._cq is not None:
+            self.path = "qcqp"
+        else:
+            self.path = "ipopt" if solver == "ipopt" else "nlp" if method == "auto" else method
+            # its solvers are built now, so that the first solve is not the slow one
+            self._nlp  # noqa: B018
+            if self.path != "ipopt":
+                self._sqp  # noqa: B018
+                if self.path == "nlp" and self.contraction and not self.soft:
+                    self._phase1  # noqa: B018
 
     def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
         """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
 
-        ``warm``: an initial guess for ``u`` (H, m) or None for a cold start (u = 0).
+        ``warm``: an initial guess for ``u`` (H, m) or None for a cold start (u = 0; the
+        condensed path starts from the minimiser without the box, and without a box it
+        needs no start).
         """
         xi = np.asarray(xi, float).reshape(-1)
         t_start = time.perf_counter_ns()
@@ -195,7 +206,62 @@ class Ocp:
             # a diverged state (inf, nan, or |x| past ~1e154, where V overflows): no solver
             # can do anything with it, and CasADi would log a warning per function call
             return self._failed(xi, bound, t, t_start)
+        if self._cq is not None:
+            sol = self._solve_condensed(xi, bound, warm, t_start)
+            if sol is not None:
+                return sol
         return self._solve_nlp(np.concatenate([xi, [bound, float(t)]]), bound, warm, t_start)
+
+    # ------------------------------------------------------------------ condensed path
+
+    def _solve_condensed(self, xi: np.ndarray, bound: float, warm, t_start: int):
+        cq, tol = self._cq, self._tol(bound)
+        w = None
+        if warm is not None and cq.boxed:  # without a box the solution is in closed form
+            w = np.zeros(cq.N)
+            uw = np.asarray(warm, float).reshape(-1)[: cq.N]
+            w[: uw.size] = uw
+        if not self.contraction:
+            r = cq.solve_free(xi, w)
+        elif self.soft:
+            r = cq.solve_soft(xi, bound, self._penalty, tol, w)
+        else:
+            r = cq.solve_bound(xi, bound, tol, w)
+        U = np.clip(r.u, cq.lo, cq.hi) if cq.boxed else r.u
+        cost, v_end = cq.cost_and_terminal(xi, U)
+        slack = bound - v_end if self.contraction else math.inf
+        if not r.converged or (r.feasible and not self.soft and slack < -tol):
+            log.warning(
+                "%s: the condensed solve did not converge (%d iterations, slack %.3g); "
+                "solving with the general path",
+                self.problem,
+                r.iterations,
+                slack,
+            )
+            return None
+        used = "qcqp"
+        if not self.contraction:
+            status = SolveStatus.OPTIMAL
+        elif self.soft:
+            status = SolveStatus.OPTIMAL if slack >= -tol else SolveStatus.INFEASIBLE_SOFT
+        elif r.feasible:
+            status = SolveStatus.OPTIMAL
+        else:
+            status, used = SolveStatus.INFEASIBLE_TAIL, "qcqp-phase1"
+        H, n = self.H, self.n
+        return OcpSolution(
+            u=U.reshape(H, self.m),
+            cost=cost,
+            status=status,
+            iterations=r.iterations,
+            solve_time_ns=time.perf_counter_ns() - t_start,
+            slack=slack,
+            problem=self.problem,
+            solver=used,
+            trajectory=lambda u: cq.states(xi, u.reshape(-1)).reshape(H + 1, n),
+        )
+
+    # ------------------------------------------------------------------ general path
 
     @functools.cached_property
     def _nlp(self) -> dict:
@@ -291,7 +357,7 @@ class Ocp:
         self._nlp  # noqa: B018 - the bounds below are set when it is built
         w0 = self._initial(warm)
         used, iters, ev, success = "sqp", 0, None, False
-        if self.path == "nlp" and self.contraction and not self.soft:
+        if self.path in ("nlp", "qcqp") and self.contraction and not self.soft:
             decided = self._decide(w0, p, bound, t_start)
             if isinstance(decided, OcpSolution):
                 return decided
@@ -458,6 +524,19 @@ def _stats(solver: NumericFunction) -> dict:
     except RuntimeError as exc:
         log.debug("no statistics from %s: %s", solver.function.name(), exc)
         return {"success": False, "return_status": "no statistics", "iter_count": 0}
+
+
+def _condensed(g, V, n: int, m: int, H: int, u_min: np.ndarray, u_max: np.ndarray):
+    """The condensed solver of this OCP, or None when it is not linear-quadratic."""
+    from controller_node.qcqp import CondensedOcp, linear_quadratic
+
+    lq = linear_quadratic(g, V, n, m)
+    if lq is None:
+        return None
+    try:
+        return CondensedOcp(*lq, H, terminal_weight=TERMINAL_WEIGHT, u_min=u_min, u_max=u_max)
+    except np.linalg.LinAlgError:  # Q not numerically positive definite: the general path
+        return None
 
 
 def _is_sx(f: ca.Function) -> bool:

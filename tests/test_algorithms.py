@@ -113,11 +113,12 @@ def ncs_command() -> list[str]:
 
 
 def test_nominal_alg1_and_alg2_give_the_same_trajectory(paper):
-    """Principle of optimality: the OCP-1 plan's tail solves OCP-2_h (measured 4.1e-8)."""
+    """Principle of optimality: the OCP-1 plan's tail solves OCP-2_h (measured 1.1e-13 with
+    the condensed path's exact solves, 4.1e-8 with SQP's)."""
     x1, x2 = paper.x("alg1-nominal"), paper.x("alg2-nominal")
     assert x1.shape == x2.shape == (60, 3)
-    np.testing.assert_allclose(x2, x1, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(paper.u("alg2-nominal"), paper.u("alg1-nominal"), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(x2, x1, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(paper.u("alg2-nominal"), paper.u("alg1-nominal"), rtol=0, atol=1e-10)
 
 
 @pytest.mark.parametrize("name", ["alg1-nominal", "alg2-nominal"])
@@ -286,21 +287,33 @@ def test_sqp_and_ipopt_give_the_same_trajectories(paper, paper_ipopt):
     ]
 
 
-def test_sqp_solves_the_nominal_reference_without_ipopt_fallback(monkeypatch):
-    used: list[tuple[str, str]] = []
-    solve = Ocp.solve
+@pytest.mark.parametrize("path", sorted((ROOT / "scenarios").glob("*.toml")), ids=lambda p: p.stem)
+def test_no_shipped_scenario_solves_with_ipopt(path, monkeypatch):
+    """Linear loops solve on the condensed path, nonlinear ones by SQP (and its phase-1);
+    no OCP so much as builds an IPOPT solver (first 150 ticks of each scenario)."""
+    built: list[Ocp] = []
+    used: Counter = Counter()
+    init, solve = Ocp.__init__, Ocp.solve
 
-    def recording(self, *args, **kw):
+    def recording_init(self, **kw):
+        init(self, **kw)
+        built.append(self)
+
+    def recording_solve(self, *args, **kw):
         sol = solve(self, *args, **kw)
-        used.append((sol.problem, sol.solver))
+        used[(self.path, sol.solver)] += 1
         return sol
 
-    monkeypatch.setattr(Ocp, "solve", recording)
-    scenario = sc.load(PAPER)
-    scenario = sc.loads(scenario.text.replace('plant = "reference-perturbed"\n', ""))
-    simulate(scenario, ticks=12)
+    monkeypatch.setattr(Ocp, "__init__", recording_init)
+    monkeypatch.setattr(Ocp, "solve", recording_solve)
+    scenario = sc.load(path)
+    simulate(scenario, ticks=min(150, scenario.run.ticks))
     assert used
-    assert Counter(s for _, s in used) == Counter({"sqp": len(used)}), Counter(used)
+    allowed = {("qcqp", "qcqp"), ("qcqp", "qcqp-phase1"), ("nlp", "sqp"), ("nlp", "sqp-phase1")}
+    assert set(used) <= allowed, used
+    linear = {lp.name for lp in scenario.loops if lp.model.is_linear}
+    assert sum(n for (p, _), n in used.items() if p == "qcqp") > 0 or not linear
+    assert not [o.problem for o in built if "_ipopt" in o.__dict__]
 
 
 # ------------------------------------------------------------------ command line

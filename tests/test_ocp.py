@@ -41,6 +41,10 @@ def make_ocp(H, *, contraction, solver="sqp", **kw):
     return Ocp(g=model.g, V=V, n=3, m=1, H=H, contraction=contraction, solver=solver, **kw)
 
 
+# the condensed path (auto, for this linear model), the general NLP path, IPOPT alone
+PATHS = [{}, {"method": "nlp"}, {"solver": "ipopt"}]
+
+
 def least_squares(xi, H):
     """Closed-form minimiser of sum_{i<H} V(x_i) + w V(x_H) for the linear model."""
     Phi = np.vstack([np.linalg.matrix_power(A, i) for i in range(1, H + 1)])
@@ -53,24 +57,34 @@ def least_squares(xi, H):
 
 
 @pytest.mark.parametrize("H", [1, 3, 6])
-@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
-def test_unconstrained_ocp3_matches_least_squares(H, solver):
-    sol = make_ocp(H, contraction=False, solver=solver).solve(X0)
+@pytest.mark.parametrize("path", PATHS)
+def test_unconstrained_ocp3_matches_least_squares(H, path):
+    sol = make_ocp(H, contraction=False, **path).solve(X0)
     assert sol.status == SolveStatus.OPTIMAL
     np.testing.assert_allclose(sol.u.ravel(), least_squares(X0, H), rtol=1e-6, atol=1e-7)
 
 
-def test_ocp1_with_inactive_contraction_matches_least_squares():
+def test_the_condensed_path_is_exact():
+    """Against the closed form, to rounding (the SQP path stops at its tolerances)."""
+    for H in (1, 3, 6):
+        sol = make_ocp(H, contraction=False).solve(X0)
+        assert sol.solver == "qcqp"
+        np.testing.assert_allclose(sol.u.ravel(), least_squares(X0, H), rtol=1e-11, atol=1e-12)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_ocp1_with_inactive_contraction_matches_least_squares(path):
     # From X0 the unconstrained optimum already contracts: the constraint is inactive.
-    sol = make_ocp(6, contraction=True).solve(X0, bound=0.9 * X0 @ P @ X0)
+    sol = make_ocp(6, contraction=True, **path).solve(X0, bound=0.9 * X0 @ P @ X0)
     assert sol.status == SolveStatus.OPTIMAL and sol.slack > 0.1
     np.testing.assert_allclose(sol.u.ravel(), least_squares(X0, 6), rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("bound_factor", [0.9, 0.2, 0.01])
-def test_last_input_is_the_argmin_of_V_at_the_block_end(bound_factor):
+def test_last_input_is_the_argmin_of_V_at_the_block_end(bound_factor, path):
     """The documented choice: u_{M-1} = argmin_u V(A x_{M-1} + B u), active constraint or not."""
-    ocp = make_ocp(3, contraction=True)
+    ocp = make_ocp(3, contraction=True, **path)
     sol = ocp.solve(X0, bound=bound_factor * X0 @ P @ X0)
     assert sol.status == SolveStatus.OPTIMAL
     x_last = sol.x[-2]
@@ -88,24 +102,27 @@ def test_sqp_and_ipopt_agree_with_active_contraction():
     np.testing.assert_allclose(a.u, b.u, rtol=1e-5, atol=1e-6)
 
 
-def test_infeasible_contraction_is_a_status_not_an_exception():
+@pytest.mark.parametrize("path", PATHS)
+def test_infeasible_contraction_is_a_status_not_an_exception(path):
     # Two steps cannot reach V = 0 from a generic state of a 3-state plant.
-    sol = make_ocp(2, contraction=True).solve(X0, bound=0.0)
+    sol = make_ocp(2, contraction=True, **path).solve(X0, bound=0.0)
     assert sol.status == SolveStatus.INFEASIBLE_TAIL
     assert sol.slack < 0
 
 
-def test_infeasibility_is_decided_by_the_phase1_least_squares():
+@pytest.mark.parametrize("path", [{}, {"method": "nlp"}])
+def test_infeasibility_is_decided_by_the_phase1_least_squares(path):
     """min_u V(x_2) from X0 in closed form (least squares on the reachable part): the
     verdict is that value against the bound, with u its minimiser, and no IPOPT."""
-    ocp = make_ocp(2, contraction=True)
+    ocp = make_ocp(2, contraction=True, **path)
     sol = ocp.solve(X0, bound=0.0)
     L = np.linalg.cholesky(P)
     C = np.hstack([A @ B, B])
     r = L.T @ np.linalg.matrix_power(A, 2) @ X0
     u = np.linalg.lstsq(L.T @ C, -r, rcond=None)[0]
     v_min = float(np.sum((r + L.T @ C @ u) ** 2))
-    assert sol.status == SolveStatus.INFEASIBLE_TAIL and sol.solver == "sqp-phase1"
+    assert sol.status == SolveStatus.INFEASIBLE_TAIL
+    assert sol.solver in ("qcqp-phase1", "sqp-phase1")
     assert sol.slack == pytest.approx(-v_min, rel=1e-7)
     x2 = sol.x[-1]
     assert x2 @ P @ x2 == pytest.approx(v_min, rel=1e-7)
@@ -120,13 +137,30 @@ def test_the_old_path_asks_ipopt_to_conclude_infeasibility():
     assert sol.status == SolveStatus.INFEASIBLE_TAIL and sol.solver == "sqp+ipopt"
 
 
-def test_soft_contraction_reports_violation():
-    sol = make_ocp(2, contraction=True, soft=True, penalty=1e3).solve(X0, bound=0.0)
+@pytest.mark.parametrize("path", PATHS)
+def test_soft_contraction_reports_violation(path):
+    sol = make_ocp(2, contraction=True, soft=True, penalty=1e3, **path).solve(X0, bound=0.0)
     assert sol.status == SolveStatus.INFEASIBLE_SOFT and np.isfinite(sol.u).all()
 
 
-def test_input_box_respected():
-    sol = make_ocp(6, contraction=False, u_min=[-0.5], u_max=[0.5]).solve(X0)
+@pytest.mark.parametrize("path", PATHS)
+def test_soft_solution_is_the_penalised_minimiser(path):
+    """Violated, the soft problem minimises J + penalty V(x_H): a linear least squares."""
+    penalty = 1e3
+    sol = make_ocp(2, contraction=True, soft=True, penalty=penalty, **path).solve(X0, bound=0.0)
+    Phi = np.vstack([np.linalg.matrix_power(A, i) for i in (1, 2)])
+    Gam = np.zeros((6, 2))
+    Gam[0:3, 0], Gam[3:6, 0], Gam[3:6, 1] = B.ravel(), (A @ B).ravel(), B.ravel()
+    W = np.kron(np.diag([1.0, TERMINAL_WEIGHT + penalty]), P)
+    u = -np.linalg.solve(Gam.T @ W @ Gam, Gam.T @ W @ Phi @ X0)
+    np.testing.assert_allclose(sol.u.ravel(), u, rtol=1e-6, atol=1e-7)
+    x2 = sol.x[-1]
+    assert sol.slack == pytest.approx(-(x2 @ P @ x2), rel=1e-9)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_input_box_respected(path):
+    sol = make_ocp(6, contraction=False, u_min=[-0.5], u_max=[0.5], **path).solve(X0)
     assert sol.ok and np.all(np.abs(sol.u) <= 0.5 + 1e-9)
     assert np.isclose(np.abs(sol.u).max(), 0.5)  # the unconstrained optimum had |u0| ~ 4
 
@@ -299,15 +333,19 @@ def test_a_start_that_meets_the_contraction_spares_the_phase1():
 def test_sqp_rejects_a_qp_point_outside_the_input_box():
     """sqpmethod + qrqp stopped ("search direction too small") at u_0 = -3.98 with the box
     [-3, 3] on this problem; clipped, that point was accepted as optimal, 41 below the true
-    optimum's cost. It is no solution now: IPOPT re-solves."""
+    optimum's cost. It is no solution now: IPOPT re-solves, and agrees with the condensed
+    path."""
     kw = dict(contraction=True, u_min=[-3.0], u_max=[3.0])
     xi = np.array([-8.0, 6.0, 0.0])
     bound = float(xi @ P @ xi)
-    sol = make_ocp(6, **kw).solve(xi, bound=bound)
+    sol = make_ocp(6, method="nlp", **kw).solve(xi, bound=bound)
     ref = make_ocp(6, solver="ipopt", **kw).solve(xi, bound=bound)
+    exact = make_ocp(6, **kw).solve(xi, bound=bound)
     assert sol.solver == "sqp+ipopt" and sol.status == ref.status == SolveStatus.OPTIMAL
     np.testing.assert_allclose(sol.u, ref.u, atol=1e-12)
     assert sol.cost == pytest.approx(287.537075, rel=1e-8)
+    assert exact.solver == "qcqp"
+    np.testing.assert_allclose(exact.u, ref.u, atol=1e-6)
 
 
 def test_sqp_without_statistics_is_a_failed_solve_not_a_crash():
@@ -323,7 +361,7 @@ def test_sqp_without_statistics_is_a_failed_solve_not_a_crash():
     kw = dict(g=g, V=V, n=2, m=2, H=5, contraction=True, u_min=[-3.0] * 2, u_max=[3.0] * 2)
     xi = np.array([-0.21, 1.272])
     bound = 0.5 * float(xi @ P2 @ xi)
-    sol = Ocp(**kw).solve(xi, bound=bound)
+    sol = Ocp(method="nlp", **kw).solve(xi, bound=bound)
     ref = Ocp(solver="ipopt", **kw).solve(xi, bound=bound)
     assert sol.solver == "sqp+ipopt" and sol.status == ref.status == SolveStatus.OPTIMAL
     np.testing.assert_allclose(sol.u, ref.u, atol=1e-12)
