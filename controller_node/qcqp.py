@@ -42,6 +42,7 @@ minimiser of ``V(x_H)`` with the least ``J``).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -58,15 +59,18 @@ _MULTIPLIER_RTOL = 1e-9  # a bound multiplier of the wrong sign by less (relativ
 _MAX_FACES = 4096  # face decompositions kept per problem (2^N at most)
 
 
+@functools.lru_cache(maxsize=64)
 def linear_quadratic(
     g: ca.Function, V: ca.Function, n: int, m: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """``(A, B, P)`` if ``g(x, u, t) = A x + B u`` and ``V(x) = x'Px`` exactly, else None.
+    """``(A, B, P)`` (read-only) if ``g(x, u, t) = A x + B u`` and ``V(x) = x'Px`` exactly,
+    else None.
 
     Decided on the expressions (SX, or MX expanded to SX): the Jacobian of ``g`` in
     ``(x, u)`` must not depend on ``x``, ``u`` or ``t``, ``g`` must not depend on ``t``
     and vanish at 0; the Hessian of ``V`` must be constant and ``V``, its gradient vanish
-    at 0. ``P`` must be positive definite and ``B`` of full column rank.
+    at 0. ``P`` must be positive definite and ``B`` of full column rank. Cached: the OCPs
+    of one loop share ``g`` and ``V``.
     """
     try:
         gs = g if g.is_a("SXFunction") else g.expand()
@@ -94,6 +98,8 @@ def linear_quadratic(
         return None
     if np.linalg.matrix_rank(B) < m or np.linalg.eigvalsh(P).min() <= 0.0:
         return None
+    for a in (A, B, P):
+        a.setflags(write=False)
     return A, B, P
 
 
