@@ -528,13 +528,13 @@ def _stats(solver: NumericFunction) -> dict:
 
 def _condensed(g, V, n: int, m: int, H: int, u_min: np.ndarray, u_max: np.ndarray):
     """The condensed solver of this OCP, or None when it is not linear-quadratic."""
-    from controller_node.qcqp import CondensedOcp, linear_quadratic
+    from controller_node.qcqp import condensed, linear_quadratic
 
     lq = linear_quadratic(g, V, n, m)
     if lq is None:
         return None
     try:
-        return CondensedOcp(*lq, H, terminal_weight=TERMINAL_WEIGHT, u_min=u_min, u_max=u_max)
+        return condensed(*lq, H, terminal_weight=TERMINAL_WEIGHT, u_min=u_min, u_max=u_max)
     except np.linalg.LinAlgError:  # Q not numerically positive definite: the general path
         return None
 

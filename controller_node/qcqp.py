@@ -103,6 +103,30 @@ def linear_quadratic(
     return A, B, P
 
 
+def condensed(
+    A: np.ndarray,
+    B: np.ndarray,
+    P: np.ndarray,
+    H: int,
+    *,
+    terminal_weight: float,
+    u_min: np.ndarray,
+    u_max: np.ndarray,
+) -> CondensedOcp:
+    """The :class:`CondensedOcp` of these data, shared by every OCP built from the same
+    (the loops of one model and V, an OCP and its soft twin): its matrices and face cache
+    depend on nothing else, and building one takes ~1.5 ms."""
+    arrays = tuple(np.ascontiguousarray(a, float) for a in (A, B, P, u_min, u_max))
+    key = tuple((a.shape, a.tobytes()) for a in arrays)
+    return _shared(key, H, float(terminal_weight))
+
+
+@functools.lru_cache(maxsize=128)
+def _shared(key: tuple, H: int, terminal_weight: float) -> CondensedOcp:
+    A, B, P, lo, hi = (np.frombuffer(b, float).reshape(shape) for shape, b in key)
+    return CondensedOcp(A, B, P, H, terminal_weight=terminal_weight, u_min=lo, u_max=hi)
+
+
 @dataclass(frozen=True, slots=True)
 class LqResult:
     """One solve: ``u`` the stacked inputs (N,), ``feasible`` False when the contraction

@@ -383,14 +383,28 @@ def test_an_active_set_that_does_not_converge_hands_over_to_the_general_path(cap
     ocp, ref = Ocp(**kw), Ocp(method="nlp", **kw)
     xi, bound = np.array([-1.0, 1.0, 1.0]), 2.0
     assert ocp.solve(xi, bound=bound).solver == "qcqp"
+    # a private copy (OCPs of the same data share theirs), crippled: no face guess is
+    # accepted and the active set gives up at once
+    ocp._cq = CondensedOcp(
+        A_REF, B_REF, P_REF, 6, terminal_weight=TERMINAL_WEIGHT, u_min=[-2.0], u_max=[2.0]
+    )
     ocp._cq._max_iter = 0
-    ocp._cq._verify = lambda *a: None  # no face guess is accepted, the loop gives up at once
+    ocp._cq._verify = lambda *a: None
     with caplog.at_level(logging.WARNING, logger="controller_node.ocp"):
         sol = ocp.solve(xi, bound=bound)
     assert "did not converge" in caplog.text
     want = ref.solve(xi, bound=bound)
     assert sol.solver == want.solver == "sqp" and sol.status == SolveStatus.OPTIMAL
     np.testing.assert_allclose(sol.u, want.u, rtol=0, atol=1e-9)
+
+
+def test_ocps_of_the_same_data_share_one_condensed_problem():
+    g, V = functions(A_REF, B_REF, P_REF)
+    kw = dict(g=g, V=V, n=3, m=1, H=4, u_min=[-1.0], u_max=[1.0])
+    hard = Ocp(contraction=True, **kw)
+    soft = Ocp(contraction=True, soft=True, **kw)
+    other = Ocp(contraction=True, **{**kw, "u_max": [2.0]})
+    assert hard._cq is soft._cq and hard._cq is not other._cq
 
 
 def test_faces_are_kept_between_solves():
