@@ -1,36 +1,53 @@
-"""OCP solve times along the paper's closed loop: our Ocp against a naive CasADi baseline.
+"""OCP solves along a closed loop: the condensed path against today's SQP path and IPOPT.
 
-What is measured, all in one run on this machine:
+What is measured, all in one run on this machine (issue 16, "Solves that never wait"):
 
-1. ``simulate(scenario, solver="sqp")`` is run once while every ``Ocp.solve`` call
-   (problem, state, bound, tick, warm start) is recorded: OCP-1 (M = 6; this is
-   also OCP-2_6), OCP-2_h for h = 1..5 and OCP-3 (N = 6) from the states the
-   three algorithms really visit, warm started exactly as the algorithms do.
-2. *ours*: each recorded call solved again by the same ``Ocp`` instance
-   (``solver="sqp"``, built once), ``--repeats`` times; the wall time of ``solve``.
-   *ours+fix*: the same with ``convexify_strategy = "eigen-clip"`` in place of
-   ``"regularize"`` in ``controller_node.ocp._SQP_OPTS`` (patched in this process
-   only, restored afterwards), recorded along its own closed loop.
-3. *naive*: per call a fresh ``casadi.Opti()``, the same cost and constraints,
-   IPOPT with default options, no warm start; build + solve wall time, and
-   IPOPT's own ``t_wall_total`` (solve only) reported separately.
-4. ``ncs.simulate.simulate`` of the whole scenario in-process, ``sqp`` vs ``ipopt``.
-5. Alternative CasADi configurations on OCP-1 (cold, from u = 0) and OCP-2_3
-   (warm, as Algorithm 2): sqpmethod with qrqp / daqp / qpOASES, fatrop on a
-   multiple-shooting transcription, IPOPT; median time and agreement of the
-   minimiser with IPOPT (tol 1e-10) to 1e-6.
+1. ``simulate(scenario, ticks)`` with the default solver records every ``Ocp.solve``
+   (the Ocp's arguments, state, bound, tick, warm start) the algorithms make.
+2. Each recorded call is solved again by four Ocps built from the same arguments:
+   *ours* (``method="auto"``: the condensed path for linear-quadratic problems),
+   *general* (``method="nlp"``: SQP with the phase-1 SQP), *today* (``method=
+   "sqp-ipopt"``: SQP, then IPOPT on every failure, the path before issue 16) and
+   *ipopt* (``solver="ipopt"``, the reference). Calls are interleaved across the
+   variants (so drift hits all alike), ``--repeats`` solves each (IPOPT once). Per
+   problem type and per status: solves, median, mean and total time; agreement with
+   IPOPT (status, largest input difference of the optimal solves).
+3. The issue's targets on *ours*: median of every problem type <= 0.1 ms, mean over all
+   solves <= 0.15 ms, infeasible solves decided in <= 0.5 ms (median).
+4. ``ncs.simulate.simulate`` in-process with ours, today and IPOPT (median of
+   ``--repeats``).
+5. Whole process: ``python -m ncs.cli simulate scenarios/paper.toml --ticks 300`` of
+   this tree and of the baseline commit (``--baseline``, default the commit before
+   issue 16, exported with ``git archive``), ``--rounds`` alternating rounds after a
+   warm-up of each: wall and CPU time (the child's user + sys), medians, the ratio per
+   round; target >= 2x.
+6. The QP solvers CasADi ships on the condensed problem: per recorded OCP-1 call, the QP
+   ``min J + lambda V(x_H)`` over the box at our multiplier, one call of each plugin
+   through NumericFunction (a search over lambda needs several), against our whole solve.
+7. ``--csv-check``: ``ncs simulate SCENARIO --csv -`` of every file in ``scenarios/`` at
+   the baseline and here, compared number by number (largest difference per loop,
+   status rows that differ, the paper's figure max |x1| after the transient per loop),
+   both against an oracle run (every solve by IPOPT at tol 1e-14 without bound
+   relaxation, on the problem scaled to ``V(xi) = 1`` where the OCP is homogeneous:
+   linear, quadratic V, no box), its first ``--oracle-ticks`` ticks.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
+import io
 import math
 import os
+import resource
+import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,18 +55,35 @@ import casadi as ca
 import numpy as np
 
 import controller_node.ocp as ocp_mod
-from controller_node.ocp import TERMINAL_WEIGHT, Ocp
+from controller_node.ocp import Ocp
+from controller_node.qcqp import linear_quadratic
 from ncs.simulate import simulate
+from plant_node.numeric import NumericFunction
 from schemas import scenario as sc
 from schemas.messages import SolveStatus
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = ROOT / "scenarios" / "paper.toml"
-TARGET_MEDIAN_MS = 0.3  # from the issue: a median OCP solve under 0.3 ms here ...
-TARGET_SPEEDUP = 8.0  # ... and at least 8x faster than the naive baseline
-AGREE_TOL = 1e-6
-FIX = {"convexify_strategy": "eigen-clip"}
-ALT_PROBLEMS = ("OCP-1", "OCP-2_3")
+BASELINE = "27c7b01"  # the last commit before issue 16 (solves that never wait)
+TARGET_MEDIAN_MS = 0.1  # every problem type
+TARGET_MEAN_MS = 0.15  # all solves of the run, fallbacks included
+TARGET_INFEASIBLE_MS = 0.5  # median of the infeasible solves
+TARGET_PROCESS_SPEEDUP = 2.0  # whole `ncs simulate` process against the baseline
+VARIANTS = {
+    "ours": {},
+    "general": {"method": "nlp"},
+    "today": {"method": "sqp-ipopt"},
+    "ipopt": {"solver": "ipopt"},
+}
+ORACLE_IPOPT = {"ipopt.tol": 1e-14, "ipopt.bound_relax_factor": 0.0, "ipopt.max_iter": 3000}
+QP_PLUGINS = {
+    "qpoases": {"printLevel": "none"},
+    "daqp": {},
+    "qrqp": {"print_iter": False, "print_header": False},
+    "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10}},
+    "proxqp": {},
+    "highs": {"highs": {"output_flag": False}},
+}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,13 +91,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--scenario",
         type=Path,
         default=DEFAULT_SCENARIO,
-        help="scenario whose closed loop supplies the states (default: paper)",
+        help="scenario whose closed loop supplies the calls (default: paper)",
+    )
+    p.add_argument("--ticks", type=int, default=300, help="ticks of the recorded loop (300)")
+    p.add_argument("--repeats", type=int, default=3, help="solves per call and variant (3)")
+    p.add_argument("--rounds", type=int, default=5, help="whole-process rounds (5; 0 = skip)")
+    p.add_argument(
+        "--baseline",
+        default=BASELINE,
+        help=f"git revision to compare the whole process with (default {BASELINE})",
     )
     p.add_argument(
-        "--repeats",
+        "--csv-check",
+        action="store_true",
+        help="compare the CSVs of every shipped scenario with the baseline and an oracle",
+    )
+    p.add_argument(
+        "--oracle-ticks",
         type=int,
-        default=3,
-        help="solves per recorded call and per simulate run (default 3)",
+        default=1000,
+        help="ticks of the oracle run per scenario in --csv-check (1000)",
     )
 
 
@@ -74,65 +121,238 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 class Call:
     """One ``Ocp.solve`` made by an algorithm during the closed loop."""
 
-    ocp: Ocp
-    spec: dict  # the keyword arguments the Ocp was built with (g, V, n, m, H, bounds, ...)
+    key: int  # the Ocp that made it (index into the recorded constructor arguments)
+    problem: str
     xi: np.ndarray
     bound: float
     t: int
     warm: np.ndarray | None
     status: SolveStatus
-    solver: str  # the path ours took: "sqp" or "sqp+ipopt" (fallback)
-    u: np.ndarray
-
-    @property
-    def problem(self) -> str:
-        return self.ocp.problem
 
 
-@contextlib.contextmanager
-def recording(calls: list[Call]) -> Iterator[None]:
-    """Record every Ocp built and solved inside the block (class patch, restored on exit)."""
+def collect(scenario: sc.Scenario, ticks: int) -> tuple[list[dict], list[Call]]:
+    """The constructor arguments of every Ocp built and every solve, along one run."""
+    specs: list[dict] = []
+    calls: list[Call] = []
+    ids: dict[int, int] = {}
     init, solve = Ocp.__init__, Ocp.solve
-    specs: dict[int, dict] = {}
 
     def rec_init(self, **kw):
         init(self, **kw)
-        specs[id(self)] = kw
+        ids[id(self)] = len(specs)
+        specs.append(kw)
 
     def rec_solve(self, xi, *, bound=math.inf, t=0, warm=None):
         sol = solve(self, xi, bound=bound, t=t, warm=warm)
+        w = None if warm is None else np.array(warm, float)
         calls.append(
-            Call(
-                ocp=self,
-                spec=specs[id(self)],
-                xi=np.array(xi, float),
-                bound=bound,
-                t=t,
-                warm=None if warm is None else np.array(warm, float),
-                status=sol.status,
-                solver=sol.solver,
-                u=sol.u.copy(),
-            )
+            Call(ids[id(self)], self.problem, np.array(xi, float), bound, t, w, sol.status)
         )
         return sol
 
     Ocp.__init__, Ocp.solve = rec_init, rec_solve
     try:
-        yield
+        simulate(scenario, ticks=ticks)
     finally:
         Ocp.__init__, Ocp.solve = init, solve
+    return specs, calls
 
 
 @contextlib.contextmanager
-def sqp_options(**changes) -> Iterator[None]:
-    """Temporarily change the project's SQP options (affects Ocps built inside the block)."""
-    saved = dict(ocp_mod._SQP_OPTS)
-    ocp_mod._SQP_OPTS.update(changes)
+def every_ocp(**changes) -> Iterator[None]:
+    """Ocps built inside the block get ``changes`` (``method=...``, ``solver=...``)."""
+    init = Ocp.__init__
+
+    def patched(self, **kw):
+        init(self, **{**kw, **changes})
+
+    Ocp.__init__ = patched
     try:
         yield
     finally:
-        ocp_mod._SQP_OPTS.clear()
-        ocp_mod._SQP_OPTS.update(saved)
+        Ocp.__init__ = init
+
+
+def problem_order(name: str) -> tuple:
+    if name.startswith("OCP-1"):
+        return (0, name)
+    if name.startswith("OCP-2_"):
+        return (1, int(name.split("_")[1].split("-")[0]), name)
+    return (2, name)
+
+
+def median_ms(ns) -> float:
+    return float(np.median(ns)) / 1e6 if len(ns) else math.nan
+
+
+def mean_ms(ns) -> float:
+    return float(np.mean(ns)) / 1e6 if len(ns) else math.nan
+
+
+# --------------------------------------------------------------------------- replay
+
+
+def replay(specs: list[dict], calls: list[Call], repeats: int) -> dict:
+    """Every call solved again by every variant; times, statuses, solver names, inputs."""
+    ocps: dict[tuple[str, int], Ocp] = {}
+    for name, changes in VARIANTS.items():
+        for k in sorted({c.key for c in calls}):
+            ocps[(name, k)] = Ocp(**{**specs[k], **changes})
+    out: dict[str, dict] = {
+        name: {"ns": [], "status": [], "solver": [], "u": []} for name in VARIANTS
+    }
+    for c in calls:
+        for name in VARIANTS:
+            ocp = ocps[(name, c.key)]
+            best = None
+            for _ in range(1 if name == "ipopt" else repeats):
+                t0 = time.perf_counter_ns()
+                sol = ocp.solve(c.xi, bound=c.bound, t=c.t, warm=c.warm)
+                ns = time.perf_counter_ns() - t0
+                out[name]["ns"].append((c, ns))
+                best = sol
+            out[name]["status"].append(best.status)
+            out[name]["solver"].append(best.solver)
+            out[name]["u"].append(best.u.copy())
+    out["_ocps"] = ocps
+    return out
+
+
+def by_status_table(calls: list[Call], rep: dict) -> dict:
+    """The issue's table: per variant and status of that variant's solve, solves and times."""
+    table: dict[str, dict] = {}
+    for name in VARIANTS:
+        status_of = {id(c): s for c, s in zip(calls, rep[name]["status"], strict=True)}
+        groups: dict[str, list[int]] = defaultdict(list)
+        for c, ns in rep[name]["ns"]:
+            groups[status_of[id(c)].name].append(ns)
+        table[name] = {
+            st: {
+                "solves": len(v) // (1 if name == "ipopt" else max(1, rep["_repeats"])),
+                "median_ms": median_ms(v),
+                "mean_ms": mean_ms(v),
+                "total_ms_per_round": float(np.sum(v))
+                / 1e6
+                / (1 if name == "ipopt" else max(1, rep["_repeats"])),
+            }
+            for st, v in sorted(groups.items())
+        }
+    return table
+
+
+def by_problem_table(calls: list[Call], rep: dict) -> dict:
+    rows: dict[str, dict] = {}
+    for prob in sorted({c.problem for c in calls}, key=problem_order):
+        row: dict = {"calls": sum(c.problem == prob for c in calls)}
+        row["infeasible"] = sum(
+            c.problem == prob and s != SolveStatus.OPTIMAL
+            for c, s in zip(calls, rep["ours"]["status"], strict=True)
+        )
+        for name in VARIANTS:
+            ns = [n for c, n in rep[name]["ns"] if c.problem == prob]
+            row[f"{name}_ms"] = median_ms(ns)
+        row["ours_solvers"] = sorted(
+            {s for c, s in zip(calls, rep["ours"]["solver"], strict=True) if c.problem == prob}
+        )
+        rows[prob] = row
+    return rows
+
+
+def agreement(calls: list[Call], rep: dict) -> dict:
+    """Each variant against IPOPT: statuses that differ, largest |du| where both are optimal."""
+    out = {}
+    ref_s, ref_u = rep["ipopt"]["status"], rep["ipopt"]["u"]
+    for name in ("ours", "general", "today"):
+        st, us = rep[name]["status"], rep[name]["u"]
+        du = [
+            float(np.abs(a - b).max())
+            for a, b, s, r in zip(us, ref_u, st, ref_s, strict=True)
+            if s == r == SolveStatus.OPTIMAL
+        ]
+        out[name] = {
+            "status_differs": sum(a != b for a, b in zip(st, ref_s, strict=True)),
+            "max_du_vs_ipopt": max(du, default=0.0),
+            "ipopt_fallbacks": sum(s == "sqp+ipopt" for s in rep[name]["solver"]),
+        }
+    return out
+
+
+def targets(calls: list[Call], rep: dict, problems: dict) -> dict:
+    ours = rep["ours"]
+    all_ns = [ns for _, ns in ours["ns"]]
+    status_of = {id(c): s for c, s in zip(calls, ours["status"], strict=True)}
+    infeasible = [ns for c, ns in ours["ns"] if status_of[id(c)] != SolveStatus.OPTIMAL]
+    worst = max(problems.items(), key=lambda kv: kv[1]["ours_ms"])
+    return {
+        "median_every_problem": {
+            "target_ms": TARGET_MEDIAN_MS,
+            "worst_problem": worst[0],
+            "worst_ms": worst[1]["ours_ms"],
+            "met": bool(worst[1]["ours_ms"] <= TARGET_MEDIAN_MS),
+        },
+        "mean_all_solves": {
+            "target_ms": TARGET_MEAN_MS,
+            "ms": mean_ms(all_ns),
+            "met": bool(mean_ms(all_ns) <= TARGET_MEAN_MS),
+        },
+        "infeasible_median": {
+            "target_ms": TARGET_INFEASIBLE_MS,
+            "solves": len(infeasible) // max(1, rep["_repeats"]),
+            "ms": median_ms(infeasible),
+            "met": bool(infeasible) and median_ms(infeasible) <= TARGET_INFEASIBLE_MS,
+        },
+    }
+
+
+# --------------------------------------------------------------------------- QP plugins
+
+
+def qp_plugins(specs: list[dict], calls: list[Call], rep: dict, repeats: int) -> dict:
+    """CasADi's QP solvers on the condensed QP of each OCP-1 call, at our multiplier."""
+    pc = [c for c in calls if c.problem == "OCP-1"]
+    if not pc:
+        return {}
+    ocp = rep["_ocps"][("ours", pc[0].key)]
+    cq = ocp._cq
+    if cq is None:
+        return {"skipped": "OCP-1 does not take the condensed path"}
+    N = cq.N
+    res: dict[str, dict] = {}
+    ours_ns = [ns for c, ns in rep["ours"]["ns"] if c.problem == "OCP-1"]
+    res["ours (whole solve)"] = {"median_ms": median_ms(ours_ns), "max_du": 0.0, "ok": len(pc)}
+    problems = []
+    for c in pc:
+        tol = ocp._tol(c.bound)
+        r = cq.solve_bound(c.xi, c.bound, tol)
+        lam = r.multiplier if r.feasible and math.isfinite(r.multiplier) else 0.0
+        Hm = cq.Q + 2.0 * lam * cq.M.T @ cq.M
+        g = cq.F @ c.xi + 2.0 * lam * cq.M.T @ (cq.E @ c.xi)
+        problems.append((0.5 * (Hm + Hm.T), g, r.u))
+    for plugin, opts in QP_PLUGINS.items():
+        try:
+            with quiet_stdout():
+                f = NumericFunction(
+                    ca.conic(
+                        f"cq_{plugin}",
+                        plugin,
+                        {"h": ca.Sparsity.dense(N, N), "a": ca.Sparsity(0, N)},
+                        {**opts, "error_on_fail": False},
+                    )
+                )
+        except RuntimeError as exc:
+            res[plugin] = {"error": str(exc).strip().splitlines()[-1][:120]}
+            continue
+        times, du, ok = [], 0.0, 0
+        with quiet_stdout():
+            for Hm, g, u in problems:
+                for _ in range(repeats):
+                    t0 = time.perf_counter_ns()
+                    out = f(h=Hm, g=g, lbx=cq.lo, ubx=cq.hi)
+                    times.append(time.perf_counter_ns() - t0)
+                ok += bool(f.stats().get("success", False))
+                du = max(du, float(np.abs(out["x"] - u).max()))
+        res[plugin] = {"median_ms": median_ms(times), "max_du": du, "ok": ok}
+    return {"calls": len(pc), "solvers": res}
 
 
 @contextlib.contextmanager
@@ -150,269 +370,198 @@ def quiet_stdout() -> Iterator[None]:
         os.close(devnull)
 
 
-def collect(scenario: sc.Scenario) -> list[Call]:
-    calls: list[Call] = []
-    with recording(calls):
-        simulate(scenario, solver="sqp")
-    return calls
+# --------------------------------------------------------------------------- processes
 
 
-def problem_order(name: str) -> tuple:
-    if name == "OCP-1":
-        return (0, 0)
-    if name.startswith("OCP-2_"):
-        return (1, int(name.split("_")[1].split("-")[0]), name)
-    return (2, name)
+def export_tree(rev: str, dest: Path) -> str:
+    """``git archive rev`` unpacked into ``dest``; returns the full commit id."""
+    commit = subprocess.run(
+        ["git", "rev-parse", "--verify", f"{rev}^{{commit}}"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    blob = subprocess.run(["git", "archive", commit], cwd=ROOT, capture_output=True, check=True)
+    with tarfile.open(fileobj=io.BytesIO(blob.stdout)) as tar:
+        tar.extractall(dest, filter="data")
+    return commit
 
 
-# --------------------------------------------------------------------------- timing
+def run_tree(
+    tree: Path, args: list[str], env: dict[str, str] | None = None
+) -> tuple[float, float, subprocess.CompletedProcess]:
+    """``python -m ncs.cli ARGS`` with ``tree``'s packages first: (wall s, CPU s, process)."""
+    env = {**os.environ, **(env or {}), "PYTHONPATH": str(tree)}
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-m", "ncs.cli", *args],
+        cwd=tree,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{tree}: ncs {' '.join(args)} failed: {proc.stderr[-500:]}")
+    return wall, cpu, proc
 
 
-def median_ms(ns: list[int] | list[float]) -> float:
-    return float(np.median(ns)) / 1e6 if len(ns) else math.nan
+def whole_process(base: Path, rounds: int, env: dict[str, str] | None = None) -> dict:
+    cmd = ["simulate", "scenarios/paper.toml", "--ticks", "300"]  # no bar: stderr is a pipe
+    run_tree(base, cmd, env)  # warm-up: page cache, first loads of the plugins, bytecode
+    run_tree(ROOT, cmd, env)
+    rows = []
+    for _ in range(rounds):
+        bw, bc, _ = run_tree(base, cmd, env)
+        nw, nc, _ = run_tree(ROOT, cmd, env)
+        rows.append({"base_s": bw, "base_cpu_s": bc, "new_s": nw, "new_cpu_s": nc})
+    ratios = [r["base_s"] / r["new_s"] for r in rows]
+    speedup = float(np.median(ratios))
+    return {
+        "command": "python -m ncs.cli " + " ".join(cmd),
+        "rounds": rows,
+        "base_s": float(np.median([r["base_s"] for r in rows])),
+        "new_s": float(np.median([r["new_s"] for r in rows])),
+        "base_cpu_s": float(np.median([r["base_cpu_s"] for r in rows])),
+        "new_cpu_s": float(np.median([r["new_cpu_s"] for r in rows])),
+        "ratios": ratios,
+        "cpu_ratio": float(np.median([r["base_cpu_s"] / r["new_cpu_s"] for r in rows])),
+        "speedup": speedup,
+        "target": TARGET_PROCESS_SPEEDUP,
+        "met": bool(speedup >= TARGET_PROCESS_SPEEDUP),
+    }
 
 
-def time_ours(calls: list[Call], repeats: int) -> dict[str, list[int]]:
-    out: dict[str, list[int]] = defaultdict(list)
-    for c in calls:
-        for _ in range(repeats):
-            t0 = time.perf_counter_ns()
-            c.ocp.solve(c.xi, bound=c.bound, t=c.t, warm=c.warm)
-            out[c.problem].append(time.perf_counter_ns() - t0)
+def time_simulate(scenario: sc.Scenario, ticks: int, repeats: int) -> dict:
+    out = {}
+    for name, changes in (
+        ("ours", {}),
+        ("today", {"method": "sqp-ipopt"}),
+        ("ipopt", {"solver": "ipopt"}),
+    ):
+        walls = []
+        with every_ocp(**changes):
+            for _ in range(repeats):
+                t0 = time.perf_counter_ns()
+                simulate(scenario, ticks=ticks)
+                walls.append(time.perf_counter_ns() - t0)
+        out[name] = median_ms(walls)
     return out
 
 
-_NAIVE_OPTS = {"print_time": False, "record_time": True, "ipopt.print_level": 0, "ipopt.sb": "yes"}
+# --------------------------------------------------------------------------- CSV check
 
 
-def naive_solve(c: Call) -> tuple[int, int, np.ndarray | None]:
-    """Fresh Opti + IPOPT per call, no warm start: (build+solve ns, IPOPT solve ns, u or None)."""
-    s = c.spec
-    g, V, m, H = s["g"], s["V"], s["m"], s["H"]
-    t0 = time.perf_counter_ns()
-    opti = ca.Opti()
-    U = opti.variable(m, H)
-    x = ca.DM(c.xi)
-    cost = 0
-    for i in range(H):
-        cost += V(x)
-        x = g(x, U[:, i], c.t + i)
-        _box(opti, x, s.get("x_min"), s.get("x_max"))
-        _box(opti, U[:, i], s.get("u_min"), s.get("u_max"))
-    vH = V(x)
-    opti.minimize(cost + TERMINAL_WEIGHT * vH)
-    if s["contraction"]:
-        opti.subject_to(vH <= c.bound)
-    opti.solver("ipopt", _NAIVE_OPTS)
+def read_csv(text: str) -> dict[tuple[str, int], tuple[list[float], str]]:
+    rows = list(csv.reader(io.StringIO(text)))
+    return {(r[0], int(r[1])): ([float(v) for v in r[2:-1] if v != ""], r[-1]) for r in rows[1:]}
+
+
+def compare(a: dict, b: dict, ticks: int | None = None) -> dict:
+    """Largest |difference| per loop of two CSVs (their common ticks) and statuses that differ."""
+    worst: dict[str, float] = defaultdict(float)
+    status = 0
+    keys = [k for k in a if k in b and (ticks is None or k[1] < ticks)]
+    for k in keys:
+        (va, sa), (vb, sb) = a[k], b[k]
+        status += sa != sb
+        d = max((abs(x - y) for x, y in zip(va, vb, strict=True)), default=0.0)
+        worst[k[0]] = max(worst[k[0]], d)
+    return {"max_abs": max(worst.values(), default=0.0), "per_loop": dict(worst), "status": status}
+
+
+def x1_after_transient(rows: dict, scenario: sc.Scenario) -> dict[str, float]:
+    """The paper's figure: max |x1| for t >= M, per loop (x1 is the first state)."""
+    worst: dict[str, float] = {lp.name: 0.0 for lp in scenario.loops}
+    M = {lp.name: lp.M for lp in scenario.loops}
+    for (name, t), (v, _) in rows.items():
+        if t >= M[name]:
+            worst[name] = max(worst[name], abs(v[0]))
+    return worst
+
+
+@contextlib.contextmanager
+def oracle_solves() -> Iterator[None]:
+    """Every Ocp built inside the block solves with IPOPT at tol 1e-14, without bound
+    relaxation; homogeneous problems (linear, quadratic V, no box) on the scaled state
+    ``xi / r`` with ``V(xi) = r^2``, bound ``/ r^2``, inputs ``* r`` back."""
+    init, solve = Ocp.__init__, Ocp.solve
+    saved = dict(ocp_mod._IPOPT_OPTS)
+
+    def patched_init(self, **kw):
+        init(self, **{**kw, "solver": "ipopt"})
+        boxes = [kw.get(k) for k in ("u_min", "u_max")]
+        free = all(b is None or not np.isfinite(np.asarray(b, float)).any() for b in boxes)
+        lq = linear_quadratic(kw["g"], kw["V"], kw["n"], kw["m"])
+        self._oracle_P = lq[2] if lq is not None and free and not self.state_bounds else None
+
+    def scaled(self, xi, *, bound=math.inf, t=0, warm=None):
+        xi = np.asarray(xi, float)
+        P = self._oracle_P
+        r = math.sqrt(float(xi @ P @ xi)) if P is not None and np.isfinite(xi).all() else 0.0
+        if r == 0.0:
+            return solve(self, xi, bound=bound, t=t, warm=warm)
+        w = None if warm is None else np.asarray(warm, float) / r
+        sol = solve(self, xi / r, bound=bound / r**2, t=t, warm=w)
+        object.__setattr__(sol, "u", sol.u * r)
+        return sol
+
+    ocp_mod._IPOPT_OPTS.update(ORACLE_IPOPT)
+    Ocp.__init__, Ocp.solve = patched_init, scaled
     try:
-        u = np.array(opti.solve().value(U), float).reshape(H, m)
-    except RuntimeError:  # infeasible: Opti raises, the naive caller catches
-        u = None
-    total = time.perf_counter_ns() - t0
-    solve_only = int(opti.stats().get("t_wall_total", math.nan) * 1e9)
-    return total, solve_only, u
+        yield
+    finally:
+        Ocp.__init__, Ocp.solve = init, solve
+        ocp_mod._IPOPT_OPTS.clear()
+        ocp_mod._IPOPT_OPTS.update(saved)
 
 
-def _box(opti: ca.Opti, e, lo, hi) -> None:
-    for k in range(e.shape[0]):
-        if lo is not None and math.isfinite(lo[k]):
-            opti.subject_to(e[k] >= lo[k])
-        if hi is not None and math.isfinite(hi[k]):
-            opti.subject_to(e[k] <= hi[k])
+def oracle_csv(path: Path, ticks: int) -> str:
+    from ncs.cli import write_csv
+
+    scenario = sc.load(path)
+    with oracle_solves():
+        res = simulate(scenario, ticks=ticks)
+    buf = tempfile.NamedTemporaryFile("w+", suffix=".csv", delete=False)
+    buf.close()
+    try:
+        write_csv(
+            buf.name,
+            {lp.index: lp.name for lp in scenario.loops},
+            [s for r in res.loops.values() for s in r.states],
+        )
+        return Path(buf.name).read_text(encoding="utf-8")
+    finally:
+        os.unlink(buf.name)
 
 
-def time_simulate(scenario: sc.Scenario, solver: str, repeats: int) -> dict:
-    total, loop = [], []
-    for _ in range(repeats):
-        t0 = time.perf_counter_ns()
-        res = simulate(scenario, solver=solver)
-        total.append(time.perf_counter_ns() - t0)
-        loop.append(res.wall_ns)
-    return {"total_ms": median_ms(total), "loop_ms": median_ms(loop), "runs": repeats}
-
-
-# --------------------------------------------------------------------------- alternatives
-
-
-def _u_bounds(s: dict, H: int) -> tuple[np.ndarray, np.ndarray]:
-    m = s["m"]
-    lo = np.full(m, -np.inf) if s.get("u_min") is None else np.asarray(s["u_min"], float)
-    hi = np.full(m, np.inf) if s.get("u_max") is None else np.asarray(s["u_max"], float)
-    return np.tile(lo, H), np.tile(hi, H)
-
-
-def single_shooting(s: dict) -> dict:
-    """The Ocp's formulation rebuilt here: w = vec(U), p = [xi, bound, t], g = V(x_H) - bound.
-
-    State boxes are not transcribed (the alternatives run on unconstrained-state loops only).
-    """
-    n, m, H, g, V = s["n"], s["m"], s["H"], s["g"], s["V"]
-    U = ca.SX.sym("u", m, H)
-    p = ca.SX.sym("p", n + 2)
-    x, cost = p[:n], 0
-    for i in range(H):
-        cost += V(x)
-        x = g(x, U[:, i], p[n + 1] + i)
-    vH = V(x)
-    lbx, ubx = _u_bounds(s, H)
-    return {
-        "nlp": {"x": ca.vec(U), "p": p, "f": cost + TERMINAL_WEIGHT * vH, "g": vH - p[n]},
-        "lbx": lbx,
-        "ubx": ubx,
-        "lbg": np.array([-np.inf]),
-        "ubg": np.array([0.0]),
-        "u_index": np.arange(m * H),
-    }
-
-
-def multiple_shooting(s: dict) -> dict:
-    """Stage-ordered w = [x0, u0, x1, u1, ..., x_H] with gap constraints, for fatrop."""
-    n, m, H, g, V = s["n"], s["m"], s["H"], s["g"], s["V"]
-    p = ca.SX.sym("p", n + 2)
-    X = [ca.SX.sym(f"x{k}", n) for k in range(H + 1)]
-    U = [ca.SX.sym(f"u{k}", m) for k in range(H)]
-    w, gs, eq, cost = [], [X[0] - p[:n]], [True] * n, 0
-    for k in range(H):
-        w += [X[k], U[k]]
-        cost += V(X[k])
-        gs.append(X[k + 1] - g(X[k], U[k], p[n + 1] + k))
-        eq += [True] * n
-    w.append(X[H])
-    vH = V(X[H])
-    gs.append(vH - p[n])
-    eq.append(False)
-    ulo, uhi = _u_bounds(s, 1)
-    lbx = np.concatenate([np.r_[np.full(n, -np.inf), ulo]] * H + [np.full(n, -np.inf)])
-    ubx = np.concatenate([np.r_[np.full(n, np.inf), uhi]] * H + [np.full(n, np.inf)])
-    u_index = np.concatenate([k * (n + m) + n + np.arange(m) for k in range(H)])
-    return {
-        "nlp": {
-            "x": ca.vertcat(*w),
-            "p": p,
-            "f": cost + TERMINAL_WEIGHT * vH,
-            "g": ca.vertcat(*gs),
-        },
-        "lbx": lbx,
-        "ubx": ubx,
-        "lbg": np.r_[np.zeros(len(eq) - 1), -np.inf],
-        "ubg": np.zeros(len(eq)),
-        "u_index": u_index,
-        "equality": eq,
-    }
-
-
-def _sqp(qpsol: str, qpsol_options: dict, **changes) -> dict:
-    opts = {**ocp_mod._SQP_OPTS, "qpsol": qpsol, "qpsol_options": qpsol_options}
-    opts.update(changes)
-    return {k: v for k, v in opts.items() if v is not None}
-
-
-_QRQP_QUIET = {"print_iter": False, "print_header": False, "error_on_fail": False}
-_IPOPT_REF = {**ocp_mod._IPOPT_OPTS}
-
-
-def alternative_configs() -> dict[str, tuple[str, str, Callable[[dict], dict]]]:
-    """name -> (plugin, transcription, options for a problem's transcription)."""
-    return {
-        "sqp+qrqp regularize (old)": ("sqpmethod", "single", lambda tr: _sqp("qrqp", _QRQP_QUIET)),
-        "sqp+qrqp eigen-clip": ("sqpmethod", "single", lambda tr: _sqp("qrqp", _QRQP_QUIET, **FIX)),
-        "sqp+qrqp no convexify": (
-            "sqpmethod",
-            "single",
-            lambda tr: _sqp("qrqp", _QRQP_QUIET, convexify_strategy=None),
-        ),
-        "sqp+daqp eigen-clip": (
-            "sqpmethod",
-            "single",
-            lambda tr: _sqp("daqp", {"error_on_fail": False}, **FIX),
-        ),
-        "sqp+qpoases eigen-clip": (
-            "sqpmethod",
-            "single",
-            lambda tr: _sqp("qpoases", {"printLevel": "none", "error_on_fail": False}, **FIX),
-        ),
-        "fatrop (multiple shooting)": (
-            "fatrop",
-            "multiple",
-            lambda tr: {
-                "structure_detection": "auto",
-                "equality": tr["equality"],
-                "expand": True,
-                "fatrop.print_level": 0,
-                "fatrop.tol": 1e-10,
-                "print_time": False,
-                "error_on_fail": False,
-            },
-        ),
-        "ipopt (tol 1e-10, reference)": ("ipopt", "single", lambda tr: dict(_IPOPT_REF)),
-    }
-
-
-def initial_guess(tr: dict, s: dict, c: Call, transcription: str) -> np.ndarray:
-    H, m = s["H"], s["m"]
-    u0 = np.zeros((H, m)) if c.warm is None else np.asarray(c.warm, float).reshape(H, m)
-    if transcription == "single":
-        return u0.reshape(-1)
-    xs = [np.asarray(c.xi, float)]  # states of the guessed inputs, so the guess has no gaps
-    for i in range(H):
-        xs.append(np.asarray(s["g"](xs[-1], u0[i], c.t + i), float).reshape(-1))
-    w = [np.r_[xs[k], u0[k]] for k in range(H)] + [xs[H]]
-    return np.concatenate(w)
-
-
-def run_alternatives(calls: list[Call], repeats: int) -> dict:
-    out: dict[str, dict] = {}
-    for prob in ALT_PROBLEMS:
-        pc = [c for c in calls if c.problem == prob]
-        if not pc:
-            continue
-        s = pc[0].spec
-        trs = {"single": single_shooting(s), "multiple": multiple_shooting(s)}
-        res: dict[str, dict] = {}
-        ref_u: list[np.ndarray] | None = None
-        configs = alternative_configs()
-        # IPOPT first: it is the reference the others are compared with
-        for name in sorted(configs, key=lambda k: not k.startswith("ipopt")):
-            plugin, kind, opts = configs[name]
-            tr = trs[kind]
-            try:
-                with quiet_stdout():
-                    solver = ca.nlpsol(f"alt_{plugin}", plugin, tr["nlp"], opts(tr))
-            except RuntimeError as exc:
-                res[name] = {"built": False, "error": str(exc).strip().splitlines()[-1][:200]}
-                continue
-            times, us, ok, iters = [], [], 0, []
-            with quiet_stdout():
-                for c in pc:
-                    w0 = initial_guess(tr, s, c, kind)
-                    p = np.r_[c.xi, c.bound, float(c.t)]
-                    for _ in range(repeats):
-                        t0 = time.perf_counter_ns()
-                        r = solver(
-                            x0=w0, p=p, lbx=tr["lbx"], ubx=tr["ubx"], lbg=tr["lbg"], ubg=tr["ubg"]
-                        )
-                        times.append(time.perf_counter_ns() - t0)
-                    st = solver.stats()
-                    ok += bool(st.get("success", False))
-                    iters.append(int(st.get("iter_count", -1)))
-                    us.append(np.asarray(r["x"], float).reshape(-1)[tr["u_index"]])
-            if ref_u is None:
-                ref_u = us
-            du = max(float(np.abs(a - b).max()) for a, b in zip(us, ref_u, strict=True))
-            res[name] = {
-                "built": True,
-                "median_ms": median_ms(times),
-                "success": ok,
-                "calls": len(pc),
-                "median_iter": float(np.median(iters)),
-                "max_du_vs_ipopt": du,
-                "agrees_1e-6": bool(du <= AGREE_TOL),
-            }
-        out[prob] = {
-            "calls": len(pc),
-            "start": "cold (u = 0)" if pc[0].warm is None else "warm (algorithm's tail)",
-            "configs": res,
+def csv_check(base: Path, oracle_ticks: int) -> dict:
+    out = {}
+    for path in sorted((ROOT / "scenarios").glob("*.toml")):
+        rel = f"scenarios/{path.name}"
+        scenario = sc.load(path)
+        old = read_csv(run_tree(base, ["simulate", rel, "--csv", "-"])[2].stdout)
+        new = read_csv(run_tree(ROOT, ["simulate", rel, "--csv", "-"])[2].stdout)
+        T = min(oracle_ticks, scenario.run.ticks)
+        ref = read_csv(oracle_csv(path, T))
+        entry = {
+            "ticks": scenario.run.ticks,
+            "new_vs_base": compare(new, old),
+            "oracle_ticks": T,
+            "base_vs_oracle": compare(old, ref, T),
+            "new_vs_oracle": compare(new, ref, T),
         }
+        if path.name == "paper.toml":
+            entry["x1_after_transient"] = {
+                "base": x1_after_transient(old, scenario),
+                "new": x1_after_transient(new, scenario),
+            }
+        out[path.name] = entry
     return out
 
 
@@ -422,135 +571,151 @@ def run_alternatives(calls: list[Call], repeats: int) -> dict:
 def run(args: argparse.Namespace) -> dict:
     scenario = sc.load(args.scenario)
     repeats = max(1, args.repeats)
-    calls = collect(scenario)
-    with sqp_options(**FIX):
-        calls_fix = collect(scenario)
-        ours_fix = time_ours(calls_fix, repeats)
-    ours = time_ours(calls, repeats)
-    naive: dict[str, list[int]] = defaultdict(list)
-    naive_solve_only: dict[str, list[int]] = defaultdict(list)
-    naive_du: dict[str, float] = defaultdict(float)
-    for c in calls:
-        for _ in range(repeats):
-            total, solve_only, u = naive_solve(c)
-            naive[c.problem].append(total)
-            naive_solve_only[c.problem].append(solve_only)
-        if u is not None and c.status == SolveStatus.OPTIMAL:
-            naive_du[c.problem] = max(naive_du[c.problem], float(np.abs(u - c.u).max()))
-
-    problems: dict[str, dict] = {}
-    for prob in sorted({c.problem for c in calls}, key=problem_order):
-        pc = [c for c in calls if c.problem == prob]
-        row = {
-            "calls": len(pc),
-            "warm": sum(c.warm is not None for c in pc),
-            "infeasible": sum(c.status != SolveStatus.OPTIMAL for c in pc),
-            "ours_ipopt_fallback": sum(c.solver != "sqp" for c in pc),
-            "ours_ms": median_ms(ours[prob]),
-            "ours_fix_ms": median_ms(ours_fix.get(prob, [])),
-            "ours_fix_ipopt_fallback": sum(
-                c.solver != "sqp" for c in calls_fix if c.problem == prob
-            ),
-            "naive_ms": median_ms(naive[prob]),
-            "naive_ipopt_solve_only_ms": median_ms(naive_solve_only[prob]),
-            "max_du_ours_vs_naive": naive_du.get(prob, 0.0),
-        }
-        row["naive_over_ours"] = row["naive_ms"] / row["ours_ms"]
-        row["naive_over_ours_fix"] = row["naive_ms"] / row["ours_fix_ms"]
-        problems[prob] = row
-    every = {
-        "calls": len(calls),
-        "ours_ms": median_ms([v for x in ours.values() for v in x]),
-        "ours_fix_ms": median_ms([v for x in ours_fix.values() for v in x]),
-        "naive_ms": median_ms([v for x in naive.values() for v in x]),
-        "naive_ipopt_solve_only_ms": median_ms([v for x in naive_solve_only.values() for v in x]),
-    }
-    every["naive_over_ours"] = every["naive_ms"] / every["ours_ms"]
-    every["naive_over_ours_fix"] = every["naive_ms"] / every["ours_fix_ms"]
-
-    def target(ms: float) -> dict:
-        speedup = every["naive_ms"] / ms
-        return {
-            "median_ms": ms,
-            "speedup": speedup,
-            "met": bool(ms < TARGET_MEDIAN_MS and speedup >= TARGET_SPEEDUP),
-        }
-
-    sim = {
-        "sqp": time_simulate(scenario, "sqp", repeats),
-        "ipopt": time_simulate(scenario, "ipopt", repeats),
-    }
-    with sqp_options(**FIX):
-        sim["sqp (eigen-clip fix)"] = time_simulate(scenario, "sqp", repeats)
-    return {
+    specs, calls = collect(scenario, args.ticks)
+    rep = replay(specs, calls, repeats)
+    rep["_repeats"] = repeats
+    problems = by_problem_table(calls, rep)
+    result: dict = {
         "scenario": str(args.scenario),
+        "ticks": args.ticks,
         "repeats": repeats,
         "casadi": ca.__version__,
+        "calls": len(calls),
         "problems": problems,
-        "all": every,
-        "targets": {
-            "median_ms_below": TARGET_MEDIAN_MS,
-            "speedup_at_least": TARGET_SPEEDUP,
-            "ours": target(every["ours_ms"]),
-            "ours_fix": target(every["ours_fix_ms"]),
-        },
-        "simulate": sim,
-        "alternatives": run_alternatives(calls, repeats),
+        "by_status": by_status_table(calls, rep),
+        "agreement": agreement(calls, rep),
+        "targets": targets(calls, rep, problems),
+        "simulate_in_process_ms": time_simulate(scenario, args.ticks, repeats),
+        "qp_plugins": qp_plugins(specs, calls, rep, repeats),
     }
+    if args.rounds > 0 or args.csv_check:
+        with tempfile.TemporaryDirectory(prefix="ncs-baseline-") as tmp:
+            try:
+                commit = export_tree(args.baseline, Path(tmp))
+            except (OSError, subprocess.CalledProcessError) as exc:
+                result["baseline"] = {"skipped": f"cannot export {args.baseline}: {exc}"}
+            else:
+                result["baseline"] = {"revision": args.baseline, "commit": commit}
+                if args.rounds > 0:
+                    # as this shell runs it (PYTHONDONTWRITEBYTECODE=1 here: every run
+                    # compiles its sources), and with a bytecode cache (outside the trees)
+                    result["process"] = {
+                        "environment as is": whole_process(Path(tmp), args.rounds),
+                        "bytecode cached": whole_process(
+                            Path(tmp),
+                            args.rounds,
+                            {
+                                "PYTHONDONTWRITEBYTECODE": "",
+                                "PYTHONPYCACHEPREFIX": str(Path(tmp) / ".pycache"),
+                            },
+                        ),
+                    }
+                if args.csv_check:
+                    result["csv_check"] = csv_check(Path(tmp), args.oracle_ticks)
+    return result
 
 
 def report(r: dict) -> str:
     lines = [
-        f"solvers: {r['scenario']} (casadi {r['casadi']}), {r['all']['calls']} OCP solves "
-        f"recorded along the closed loop, {r['repeats']} repeats each; times are medians [ms]",
+        f"solvers: {r['scenario']} (casadi {r['casadi']}), {r['calls']} OCP solves recorded "
+        f"along {r['ticks']} ticks, {r['repeats']} repeats each (IPOPT once); medians [ms]",
         "",
-        f"{'problem':<9} {'calls':>5} {'warm':>4} {'infeas':>6} | {'ours':>7} {'fallbk':>6} "
-        f"| {'ours+fix':>8} {'fallbk':>6} | {'naive':>7} {'ipopt':>7} | {'naive/ours':>10} "
-        f"{'naive/fix':>9} | {'max|du|':>8}",
-        f"{'':<9} {'':>5} {'':>4} {'':>6} | {'sqp':>7} {'ipopt':>6} | {'sqp':>8} "
-        f"{'ipopt':>6} | {'build+':>7} {'solve':>7} | {'':>10} {'':>9} | {'vs naive':>8}",
+        f"{'problem':<12} {'calls':>5} {'infeas':>6} | {'ours':>7} {'general':>7} {'today':>7} "
+        f"{'ipopt':>7} | ours solved by",
     ]
     for name, p in r["problems"].items():
         lines.append(
-            f"{name:<9} {p['calls']:>5} {p['warm']:>4} {p['infeasible']:>6} | {p['ours_ms']:>7.3f} "
-            f"{p['ours_ipopt_fallback']:>6} | {p['ours_fix_ms']:>8.3f} "
-            f"{p['ours_fix_ipopt_fallback']:>6} | {p['naive_ms']:>7.2f} "
-            f"{p['naive_ipopt_solve_only_ms']:>7.2f} | {p['naive_over_ours']:>9.1f}x "
-            f"{p['naive_over_ours_fix']:>8.1f}x | {p['max_du_ours_vs_naive']:>8.1e}"
+            f"{name:<12} {p['calls']:>5} {p['infeasible']:>6} | {p['ours_ms']:>7.3f} "
+            f"{p['general_ms']:>7.3f} {p['today_ms']:>7.3f} {p['ipopt_ms']:>7.2f} | "
+            + ", ".join(p["ours_solvers"])
         )
-    a = r["all"]
-    lines.append(
-        f"{'all':<9} {a['calls']:>5} {'':>4} {'':>6} | {a['ours_ms']:>7.3f} {'':>6} | "
-        f"{a['ours_fix_ms']:>8.3f} {'':>6} | {a['naive_ms']:>7.2f} "
-        f"{a['naive_ipopt_solve_only_ms']:>7.2f} | {a['naive_over_ours']:>9.1f}x "
-        f"{a['naive_over_ours_fix']:>8.1f}x |"
-    )
-    t = r["targets"]
-    for key, label in (("ours", "ours"), ("ours_fix", "ours+fix")):
-        v = t[key]
+    lines += ["", f"{'by status':<20} {'solves':>6} {'median':>8} {'mean':>8} {'total/run':>10}"]
+    for name, rows in r["by_status"].items():
+        for st, v in rows.items():
+            lines.append(
+                f"{name + ' ' + st:<32} {v['solves']:>6} {v['median_ms']:>8.3f} "
+                f"{v['mean_ms']:>8.3f} {v['total_ms_per_round']:>10.1f}"
+            )
+    lines += ["", "against IPOPT (tol 1e-10): statuses differing, max |du| of optimal solves"]
+    for name, v in r["agreement"].items():
         lines.append(
-            f"target (median < {t['median_ms_below']} ms and >= "
-            f"{t['speedup_at_least']:.0f}x naive), {label:<8}: "
-            f"{v['median_ms']:.3f} ms, {v['speedup']:.1f}x -> "
-            f"{'met' if v['met'] else 'NOT met'}"
+            f"  {name:<8} {v['status_differs']:>4} differ   max|du| {v['max_du_vs_ipopt']:.1e}   "
+            f"IPOPT fallbacks {v['ipopt_fallbacks']}"
         )
-    lines += ["", "whole simulate in-process (median of runs) [ms]:"]
-    for name, v in r["simulate"].items():
-        lines.append(f"  {name:<22} total {v['total_ms']:>7.0f}   loop only {v['loop_ms']:>7.0f}")
-    for prob, alt in r["alternatives"].items():
+    t = r["targets"]
+    m, a, i = t["median_every_problem"], t["mean_all_solves"], t["infeasible_median"]
+    verdict = {True: "met", False: "NOT met"}
+    lines += [
+        "",
+        f"target median of every problem <= {m['target_ms']} ms: worst {m['worst_problem']} "
+        f"{m['worst_ms']:.3f} ms -> {verdict[m['met']]}",
+        f"target mean of all solves <= {a['target_ms']} ms: {a['ms']:.3f} ms -> "
+        f"{verdict[a['met']]}",
+        f"target infeasible decided <= {i['target_ms']} ms (median): {i['solves']} solves, "
+        f"{i['ms']:.3f} ms -> {verdict[i['met']]}",
+    ]
+    s = r["simulate_in_process_ms"]
+    lines.append(
+        f"simulate in-process (median) [ms]: ours {s['ours']:.0f}, today {s['today']:.0f}, "
+        f"ipopt {s['ipopt']:.0f}"
+    )
+    if "process" in r:
+        first = next(iter(r["process"].values()))
         lines += [
             "",
-            f"alternatives on {prob}: {alt['calls']} calls, {alt['start']}",
-            f"  {'configuration':<30} {'median':>8} {'ok':>7} {'iter':>5} "
-            f"{'max|du| vs IPOPT':>17} agrees 1e-6",
+            f"whole process, `{first['command']}`, baseline {r['baseline']['commit'][:10]}, "
+            f"{len(first['rounds'])} rounds:",
         ]
-        for name, v in alt["configs"].items():
-            if not v["built"]:
-                lines.append(f"  {name:<30} not built: {v['error']}")
-                continue
+        solves_s = sum(v["total_ms_per_round"] for v in r["by_status"]["ours"].values()) / 1e3
+        for label, p in r["process"].items():
+            ceiling = p["base_cpu_s"] / max(p["new_cpu_s"] - solves_s, 1e-9)
+            lines += [
+                f"  {label}: median wall {p['base_s']:.2f} s -> {p['new_s']:.2f} s, CPU "
+                f"{p['base_cpu_s']:.2f} s -> {p['new_cpu_s']:.2f} s ({p['cpu_ratio']:.2f}x); "
+                "wall ratio per round " + ", ".join(f"{x:.2f}" for x in p["ratios"]),
+                f"    target >= {p['target']:.0f}x (median wall ratio): {p['speedup']:.2f}x -> "
+                f"{verdict[p['met']]}   (CPU ratio if our {solves_s * 1e3:.0f} ms of solves "
+                f"took no time: {ceiling:.2f}x)",
+            ]
+    elif "baseline" in r and "skipped" in r["baseline"]:
+        lines += ["", f"whole process: {r['baseline']['skipped']}"]
+    qp = r.get("qp_plugins", {})
+    if "solvers" in qp:
+        lines += [
+            "",
+            f"condensed QP at our multiplier, OCP-1 ({qp['calls']} calls), one call per plugin:",
+        ]
+        for name, v in qp["solvers"].items():
+            if "error" in v:
+                lines.append(f"  {name:<20} not built: {v['error']}")
+            else:
+                lines.append(
+                    f"  {name:<20} {v['median_ms']:>7.3f} ms   ok {v['ok']:>3}   "
+                    f"max|du| vs ours {v['max_du']:.1e}"
+                )
+    if "csv_check" in r:
+        lines += [
+            "",
+            "CSV check (ncs simulate --csv -), max |difference|: new vs baseline; both vs the "
+            "oracle (first ticks)",
+        ]
+        for name, v in r["csv_check"].items():
             lines.append(
-                f"  {name:<30} {v['median_ms']:>8.3f} {v['success']:>3}/{v['calls']:<3} "
-                f"{v['median_iter']:>5.0f} {v['max_du_vs_ipopt']:>17.1e} "
-                f"{'yes' if v['agrees_1e-6'] else 'NO'}"
+                f"  {name:<18} {v['new_vs_base']['max_abs']:.1e} ({v['new_vs_base']['status']} "
+                f"status rows differ) | oracle {v['oracle_ticks']} ticks: base "
+                f"{v['base_vs_oracle']['max_abs']:.1e}, new {v['new_vs_oracle']['max_abs']:.1e}"
             )
+            for loop, d in v["new_vs_base"]["per_loop"].items():
+                lines.append(
+                    f"      {loop:<16} {d:.1e}   oracle: base "
+                    f"{v['base_vs_oracle']['per_loop'].get(loop, 0.0):.1e}, new "
+                    f"{v['new_vs_oracle']['per_loop'].get(loop, 0.0):.1e}"
+                )
+            if "x1_after_transient" in v:
+                xa = v["x1_after_transient"]
+                for loop in xa["base"]:
+                    lines.append(
+                        f"      max|x1| t>=M {loop:<16} base {xa['base'][loop]:.12f}  "
+                        f"new {xa['new'][loop]:.12f}"
+                    )
     return "\n".join(lines)
