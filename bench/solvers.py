@@ -20,7 +20,8 @@ What is measured, all in one run on this machine (issue 16, "Solves that never w
    this tree and of the baseline commit (``--baseline``, default the commit before
    issue 16, exported with ``git archive``), ``--rounds`` alternating rounds after a
    warm-up of each: wall and CPU time (the child's user + sys), medians, the ratio per
-   round; target >= 2x.
+   round; target >= 2x, in wall time and in CPU time (wall alone is at the mercy of
+   the machine's other load).
 6. The QP solvers CasADi ships on the condensed problem: per recorded OCP-1 call, the QP
    ``min J + lambda V(x_H)`` over the box at our multiplier, one call of each plugin
    through NumericFunction (a search over lambda needs several), against our whole solve.
@@ -433,7 +434,13 @@ def whole_process(base: Path, rounds: int, env: dict[str, str] | None = None) ->
         "cpu_ratio": float(np.median([r["base_cpu_s"] / r["new_cpu_s"] for r in rows])),
         "speedup": speedup,
         "target": TARGET_PROCESS_SPEEDUP,
-        "met": bool(speedup >= TARGET_PROCESS_SPEEDUP),
+        # wall time alone swung from 1.2x to 4.6x between rounds on a loaded machine: the
+        # target counts as met only when the CPU time (the process's own work) agrees
+        "met": bool(
+            speedup >= TARGET_PROCESS_SPEEDUP
+            and np.median([r["base_cpu_s"] / r["new_cpu_s"] for r in rows])
+            >= TARGET_PROCESS_SPEEDUP
+        ),
     }
 
 
@@ -673,9 +680,9 @@ def report(r: dict) -> str:
                 f"  {label}: median wall {p['base_s']:.2f} s -> {p['new_s']:.2f} s, CPU "
                 f"{p['base_cpu_s']:.2f} s -> {p['new_cpu_s']:.2f} s ({p['cpu_ratio']:.2f}x); "
                 "wall ratio per round " + ", ".join(f"{x:.2f}" for x in p["ratios"]),
-                f"    target >= {p['target']:.0f}x (median wall ratio): {p['speedup']:.2f}x -> "
-                f"{verdict[p['met']]}   (CPU ratio if our {solves_s * 1e3:.0f} ms of solves "
-                f"took no time: {ceiling:.2f}x)",
+                f"    target >= {p['target']:.0f}x in wall and CPU time: {p['speedup']:.2f}x, "
+                f"{p['cpu_ratio']:.2f}x -> {verdict[p['met']]}   (CPU ratio if our "
+                f"{solves_s * 1e3:.0f} ms of solves took no time: {ceiling:.2f}x)",
             ]
     elif "baseline" in r and "skipped" in r["baseline"]:
         lines += ["", f"whole process: {r['baseline']['skipped']}"]
