@@ -59,7 +59,6 @@ import controller_node.ocp as ocp_mod
 from controller_node.ocp import Ocp
 from controller_node.qcqp import linear_quadratic
 from ncs.simulate import simulate
-from plant_node.numeric import NumericFunction
 from schemas import scenario as sc
 from schemas.messages import SolveStatus
 
@@ -332,7 +331,7 @@ def qp_plugins(specs: list[dict], calls: list[Call], rep: dict, repeats: int) ->
     for plugin, opts in QP_PLUGINS.items():
         try:
             with quiet_stdout():
-                f = NumericFunction(
+                f = ocp_mod.NumericFunction(  # the fast CasADi call the OCP uses
                     ca.conic(
                         f"cq_{plugin}",
                         plugin,
