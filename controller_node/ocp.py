@@ -44,6 +44,11 @@ solvers only for a problem that takes it.
 solve), ``"qcqp-phase1"`` (infeasible, decided by its phase-1; ``u`` minimises
 ``V(x_H)``), ``"sqp"``, ``"sqp-phase1"`` (infeasible, decided by the phase-1 SQP),
 ``"sqp+ipopt"`` (IPOPT after a failed SQP), ``"ipopt"``, ``"none"`` (a diverged state).
+
+This module is long because one class, :class:`Ocp`, keeps both paths behind one
+``solve``: the dispatch to the condensed path (whose mathematics is in
+``controller_node/qcqp.py``) and the general NLP with its phase-1 problem, the IPOPT
+fallback and the checks of what a solver returns.
 """
 
 from __future__ import annotations

@@ -266,15 +266,13 @@ def test_a_diverged_state_fails_at_once_without_calling_the_solver(x0, capfd):
 
 # ----------------------------------------------------------------------------- general path
 
-PENDULUM = ["x0 + 0.1*x1", "x1 + 0.1*(9.81*sin(x0) - 0.2*x1 + u0)"]
-V_PENDULUM = "2*x0^2 + x0*x1 + 0.5*x1^2"
-
 
 def pendulum_ocp(H, **kw):
-    from plant_node.expr_casadi import compile_scalar, compile_vector
-
-    g = compile_vector(PENDULUM, x_dim=2, u_dim=1, name="pendulum")
-    V = compile_scalar(V_PENDULUM, x_dim=2, name="V")
+    """The pendulum of scenarios/three-loops.toml, |u| <= 1, V = 2 x0^2 + x0 x1 + x1^2 / 2."""
+    x, u, t = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("t")
+    f = ca.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * (9.81 * ca.sin(x[0]) - 0.2 * x[1] + u[0]))
+    g = ca.Function("pendulum", [x, u, t], [f])
+    V = ca.Function("V", [x], [V_pend(x)])
     return Ocp(g=g, V=V, n=2, m=1, H=H, contraction=True, u_min=[-1.0], u_max=[1.0], **kw)
 
 

@@ -19,9 +19,9 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from controller_node.algorithms import loop_ocp
 from controller_node.ocp import FEAS_TOL, TERMINAL_WEIGHT, Ocp
 from controller_node.qcqp import CondensedOcp, linear_quadratic, secular
-from plant_node.expr_casadi import compile_scalar, compile_vector
 from schemas import scenario as sc
 from schemas.messages import SolveStatus
 
@@ -321,38 +321,82 @@ def test_secular_equation_root(beta, s2, frac):
     assert S == pytest.approx(delta, rel=1e-10)
 
 
+EXPR_SCENARIO = """
+[models.di]
+kind = "expr"
+f = ["x0 + 0.5*x1", "x1 + 0.5*u0"]
+[models.pendulum]
+kind = "expr"
+f = ["x0 + 0.1*x1", "x1 + 0.1*(9.81*sin(x0) + u0)"]
+[[loops]]
+name = "di"
+model = "di"
+x0 = [1.0, 0.0]
+V = "x0^2 + x0*x1 + x1^2"
+c = 0.8
+algorithm = 1
+M = 3
+[[loops]]
+name = "pendulum"
+model = "pendulum"
+x0 = [0.1, 0.0]
+V = "x0^2 + x0*x1 + x1^2"
+c = 0.8
+algorithm = 1
+M = 3
+"""
+
+
 def test_linear_quadratic_is_recognised_exactly():
     g, V = functions(A_REF, B_REF, P_REF)
     A, B, P = linear_quadratic(g, V, 3, 1)
     np.testing.assert_array_equal(A, A_REF)
     np.testing.assert_array_equal(B, B_REF)
     np.testing.assert_array_equal(P, P_REF)
-    # the scenario language: a linear "expr" model and a V written as a polynomial
-    g2 = compile_vector(["x0 + 0.5*x1", "x1 + 0.5*u0"], x_dim=2, u_dim=1, name="di")
-    V2 = compile_scalar("x0^2 + x0*x1 + x1^2", x_dim=2, name="V")
-    A2, B2, P2 = linear_quadratic(g2, V2, 2, 1)
-    np.testing.assert_allclose(A2, [[1.0, 0.5], [0.0, 1.0]])
-    np.testing.assert_allclose(B2, [[0.0], [0.5]])
-    np.testing.assert_allclose(P2, [[1.0, 0.5], [0.5, 1.0]])
+
+
+def test_the_scenario_language_gets_the_condensed_path_when_linear():
+    """A linear "expr" model with V written as a polynomial is condensed; the pendulum not."""
+    di, pendulum = sc.loads(EXPR_SCENARIO).loops
+    ocp = loop_ocp(di, 3, contraction=True, name="OCP-1")
+    assert ocp.path == "qcqp"
+    A, B, P = linear_quadratic(ocp._g, ocp._V, 2, 1)
+    np.testing.assert_allclose(A, [[1.0, 0.5], [0.0, 1.0]])
+    np.testing.assert_allclose(B, [[0.0], [0.5]])
+    np.testing.assert_allclose(P, [[1.0, 0.5], [0.5, 1.0]])
+    assert loop_ocp(pendulum, 3, contraction=True, name="OCP-1").path == "nlp"
+
+
+def _g(f):
+    x, u, t = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("t")
+    return ca.Function("g", [x, u, t], [ca.vertcat(*f(x, u[0], t))])
+
+
+def _V(f):
+    x = ca.SX.sym("x", 2)
+    return ca.Function("V", [x], [f(x)])
+
+
+def _sq(x):
+    return x[0] ** 2 + x[1] ** 2
 
 
 @pytest.mark.parametrize(
-    ("f", "V"),
+    ("g", "V"),
     [
-        (["x0 + 0.1*x1", "x1 + 0.1*(9.81*sin(x0) + u0)"], "x0^2 + x1^2"),  # nonlinear
-        (["x0 + 0.1*x1", "x1 + 0.1*u0*t"], "x0^2 + x1^2"),  # time-varying
-        (["x0 + 0.1*x1 + 1", "x1 + 0.1*u0"], "x0^2 + x1^2"),  # affine
-        (["x0 + 0.1*x1", "x1"], "x0^2 + x1^2"),  # B = 0
-        (["x0 + 0.1*x1", "x1 + 0.1*u0"], "x0^4 + x1^2"),  # V not quadratic
-        (["x0 + 0.1*x1", "x1 + 0.1*u0"], "x0^2 + x1^2 + x0"),  # V with a linear term
-        (["x0 + 0.1*x1", "x1 + 0.1*u0"], "x0^2"),  # P singular
+        (_g(lambda x, u, t: [x[0] + 0.1 * x[1], x[1] + 0.1 * (9.81 * ca.sin(x[0]) + u)]), _V(_sq)),
+        (_g(lambda x, u, t: [x[0] + 0.1 * x[1], x[1] + 0.1 * u * t]), _V(_sq)),  # time-varying
+        (_g(lambda x, u, t: [x[0] + 0.1 * x[1] + 1, x[1] + 0.1 * u]), _V(_sq)),  # affine
+        (_g(lambda x, u, t: [x[0] + 0.1 * x[1], x[1] + 0 * u]), _V(_sq)),  # B = 0
+        (_g(lambda x, u, t: [x[0] + 0.1 * x[1], x[1] + 0.1 * u]), _V(lambda x: x[0] ** 4)),
+        (_g(lambda x, u, t: [x[0] + 0.1 * x[1], x[1] + 0.1 * u]), _V(lambda x: _sq(x) + x[0])),
+        (_g(lambda x, u, t: [x[0] + 0.1 * x[1], x[1] + 0.1 * u]), _V(lambda x: x[0] ** 2)),
     ],
+    ids=["nonlinear", "time-varying", "affine", "B=0", "V quartic", "V linear term", "P singular"],
 )
-def test_other_problems_take_the_general_path(f, V):
-    g = compile_vector(f, x_dim=2, u_dim=1, name="g")
-    Vf = compile_scalar(V, x_dim=2, name="V")
-    assert linear_quadratic(g, Vf, 2, 1) is None
-    ocp = Ocp(g=g, V=Vf, n=2, m=1, H=3, contraction=True)
+def test_other_problems_take_the_general_path(g, V):
+    assert linear_quadratic(g, V, 2, 1) is None
+    ocp = Ocp(g=g, V=V, n=2, m=1, H=3, contraction=True)
     assert ocp.path == "nlp"
 
 
