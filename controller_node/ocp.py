@@ -8,8 +8,9 @@ constraint, ``t`` the tick of ``xi`` (time-varying nominal models see
 
 Formulation: single shooting over the nominal model, one CasADi NLP per
 horizon built once in the constructor and solved many times with parameters
-``p = [xi, bound, t]`` and warm starts. Input boxes are variable bounds;
-state boxes are constraints on the predicted ``x_1 .. x_H``.
+``p = [xi, bound, t]`` and warm starts (for the general path below; the
+condensed path builds its matrices once instead). Input boxes are variable
+bounds; state boxes are constraints on the predicted ``x_1 .. x_H``.
 
 The last input: ``u_{H-1}`` does not appear in the spec's cost, so its
 minimiser is not unique. We add ``TERMINAL_WEIGHT * V(x_H)`` to the cost:
@@ -19,19 +20,41 @@ makes nominal Algorithms 1 and 2 coincide still holds (the tail of an OCP-1
 solution solves OCP-2_h with the same terminal weight). ``tests/test_ocp.py``
 pins this choice.
 
-Solvers: ``sqpmethod`` with the ``qrqp`` QP solver (fast, warm-startable) is
-the default, with ``convexify_strategy = "eigen-clip"``: "regularize" turned
-the Newton steps on this problem into short gradient-like steps, so SQP hit
-its iteration limit (cold starts from ``u = 0`` of the open-loop unstable
-plant above all). With eigen-clip a feasible solve takes one or two SQP
-iterations, cold or warm. When SQP does not succeed, the same problem is
-re-solved with IPOPT, whose infeasibility detection is reliable; only then is
-a solve declared infeasible. ``bench/solvers.py`` measures all of this.
+Solvers. ``solver="sqp"`` (the default) picks a path per problem:
+
+* linear model, quadratic ``V``, no state box (every shipped scenario's controller):
+  :mod:`controller_node.qcqp`, the condensed convex QCQP solved exactly (the dual of the
+  contraction constraint, an active set over input boxes), its phase-1 least squares
+  deciding infeasibility at once;
+* otherwise the general path: ``sqpmethod`` with the ``qrqp`` QP solver and
+  ``convexify_strategy = "eigen-clip"`` ("regularize" turned the Newton steps into short
+  gradient-like steps, so SQP hit its iteration limit). For the contraction, a start that
+  meets it is a feasibility witness; without one a phase-1 SQP (``min V(x_H)`` under the
+  boxes, warm started like the main solve) runs first, and a minimum above the bound is
+  declared infeasible at once (for a nonconvex model that is a local verdict). IPOPT
+  re-solves only what SQP fails on although the phase-1 found a feasible point.
+
+``solver="ipopt"`` is the reference (IPOPT alone, tol 1e-10), for tests and ``--solver
+ipopt``; ``method="nlp"`` forces the general path, ``method="sqp-ipopt"`` is the path
+before the phase-1 problem (SQP, then IPOPT on every failure), kept for
+``bench/solvers.py``. IPOPT is built on first use, the general path's NLP and SQP
+solvers only for a problem that takes it.
+
+``OcpSolution.solver`` says what produced the result: ``"qcqp"`` (the condensed exact
+solve), ``"qcqp-phase1"`` (infeasible, decided by its phase-1; ``u`` minimises
+``V(x_H)``), ``"sqp"``, ``"sqp-phase1"`` (infeasible, decided by the phase-1 SQP),
+``"sqp+ipopt"`` (IPOPT after a failed SQP), ``"ipopt"``, ``"none"`` (a diverged state).
+
+This module is long because one class, :class:`Ocp`, keeps both paths behind one
+``solve``: the dispatch to the condensed path (whose mathematics is in
+``controller_node/qcqp.py``) and the general NLP with its phase-1 problem, the IPOPT
+fallback and the checks of what a solver returns.
 """
 
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import time
 from collections.abc import Callable
@@ -49,6 +72,9 @@ from schemas.scenario import LoopSpec
 
 TERMINAL_WEIGHT = 1e-3
 FEAS_TOL = 1e-7  # constraint violation accepted as feasible
+METHODS = ("auto", "nlp", "sqp-ipopt")
+
+log = logging.getLogger(__name__)
 
 _SQP_OPTS = {
     "qpsol": "qrqp",
@@ -115,7 +141,9 @@ class Ocp:
 
     ``contraction``: OCP-1 / OCP-2_h (True) or OCP-3 (False). ``soft``: the
     contraction constraint gets a slack ``s >= 0`` with cost ``penalty * s``.
-    ``solver``: "sqp" (default, IPOPT fallback) or "ipopt" (reference).
+    ``solver``: "sqp" (default) or "ipopt" (reference). ``method`` (with "sqp"):
+    "auto" (default), "nlp" (the general path always) or "sqp-ipopt" (the old path);
+    see the module docstring. ``path`` says which one this problem takes.
     """
 
     def __init__(
@@ -135,23 +163,120 @@ class Ocp:
         penalty: float = 1e4,
         solver: str = "sqp",
         name: str | None = None,
+        method: str = "auto",
     ) -> None:
         if H < 1:
             raise SolverError(f"horizon must be >= 1, got {H}")
         if solver not in ("sqp", "ipopt"):
             raise SolverError(f"unknown solver {solver!r} (use 'sqp' or 'ipopt')")
+        if method not in METHODS:
+            raise SolverError(f"unknown method {method!r} (use one of {', '.join(METHODS)})")
         self.n, self.m, self.H = n, m, H
         self.contraction, self.soft = contraction, soft and contraction
         self._penalty = penalty
         self.problem = name or (f"OCP-2_{H}" if contraction else "OCP-3")
         self.solver_name = solver
+        self.method = method
         inf = math.inf
         u_min = np.full(m, -inf) if u_min is None else np.asarray(u_min, float)
         u_max = np.full(m, inf) if u_max is None else np.asarray(u_max, float)
         x_min = np.full(n, -inf) if x_min is None else np.asarray(x_min, float)
         x_max = np.full(n, inf) if x_max is None else np.asarray(x_max, float)
         self.state_bounds = bool(np.isfinite(x_min).any() or np.isfinite(x_max).any())
+        self._g, self._V = g, V
+        self._bounds = (u_min, u_max, x_min, x_max)
+        self._cq = None
+        if solver == "sqp" and method == "auto" and not self.state_bounds:
+            self._cq = _condensed(g, V, n, m, H, u_min, u_max)
+        if self._cq is not None:
+            self.path = "qcqp"
+        else:
+            self.path = "ipopt" if solver == "ipopt" else "nlp" if method == "auto" else method
+            # its solvers are built now, so that the first solve is not the slow one
+            self._nlp  # noqa: B018
+            if self.path != "ipopt":
+                self._sqp  # noqa: B018
+                if self.path == "nlp" and self.contraction and not self.soft:
+                    self._phase1  # noqa: B018
 
+    def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
+        """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
+
+        ``warm``: an initial guess for ``u`` (H, m) or None for a cold start (u = 0; the
+        condensed path starts from the minimiser without the box, and without a box it
+        needs no start).
+        """
+        xi = np.asarray(xi, float).reshape(-1)
+        t_start = time.perf_counter_ns()
+        # x'x in Python floats: overflow gives inf without numpy's warning machinery (a
+        # third of the cost), and the check runs on every solve
+        if not math.isfinite(sum(v * v for v in xi.tolist())):
+            # a diverged state (inf, nan, or |x| past ~1e154, where V overflows): no solver
+            # can do anything with it, and CasADi would log a warning per function call
+            return self._failed(xi, bound, t, t_start)
+        if self._cq is not None:
+            sol = self._solve_condensed(xi, bound, warm, t_start)
+            if sol is not None:
+                return sol
+        return self._solve_nlp(np.concatenate([xi, [bound, float(t)]]), bound, warm, t_start)
+
+    # ------------------------------------------------------------------ condensed path
+
+    def _solve_condensed(self, xi: np.ndarray, bound: float, warm, t_start: int):
+        cq, tol = self._cq, self._tol(bound)
+        w = None
+        if warm is not None and cq.boxed:  # without a box the solution is in closed form
+            w = np.zeros(cq.N)
+            uw = np.asarray(warm, float).reshape(-1)[: cq.N]
+            w[: uw.size] = uw
+        if not self.contraction:
+            r = cq.solve_free(xi, w)
+        elif self.soft:
+            r = cq.solve_soft(xi, bound, self._penalty, tol, w)
+        else:
+            r = cq.solve_bound(xi, bound, tol, w)
+        U = np.clip(r.u, cq.lo, cq.hi) if cq.boxed else r.u
+        cost, v_end = cq.cost_and_terminal(xi, U)
+        slack = bound - v_end if self.contraction else math.inf
+        if not r.converged or (r.feasible and not self.soft and slack < -tol):
+            log.warning(
+                "%s: the condensed solve did not converge (%d iterations, slack %.3g); "
+                "solving with the general path",
+                self.problem,
+                r.iterations,
+                slack,
+            )
+            return None
+        used = "qcqp"
+        if not self.contraction:
+            status = SolveStatus.OPTIMAL
+        elif self.soft:
+            status = SolveStatus.OPTIMAL if slack >= -tol else SolveStatus.INFEASIBLE_SOFT
+        elif r.feasible:
+            status = SolveStatus.OPTIMAL
+        else:
+            status, used = SolveStatus.INFEASIBLE_TAIL, "qcqp-phase1"
+        H, n = self.H, self.n
+        return OcpSolution(
+            u=U.reshape(H, self.m),
+            cost=cost,
+            status=status,
+            iterations=r.iterations,
+            solve_time_ns=time.perf_counter_ns() - t_start,
+            slack=slack,
+            problem=self.problem,
+            solver=used,
+            trajectory=lambda u: cq.states(xi, u.reshape(-1)).reshape(H + 1, n),
+        )
+
+    # ------------------------------------------------------------------ general path
+
+    @functools.cached_property
+    def _nlp(self) -> dict:
+        """The single-shooting NLP, its phase-1 twin and their bounds (solvers built apart)."""
+        n, m, H, g, V = self.n, self.m, self.H, self._g, self._V
+        u_min, u_max, x_min, x_max = self._bounds
+        inf = math.inf
         sym = ca.SX if _is_sx(g) and _is_sx(V) else ca.MX
         U = sym.sym("u", m, H)
         p = sym.sym("p", n + 2)  # [xi, bound, t]
@@ -172,13 +297,14 @@ class Ocp:
             g_con.append(ca.vertcat(*xs[1:]))
             lbg.append(np.tile(x_min, H))
             ubg.append(np.tile(x_max, H))
+        n_state_con = len(g_con)
         if self.contraction:
             if self.soft:
                 s = sym.sym("s")
                 w.append(s)
                 lbw.append([0.0])
                 ubw.append([inf])
-                cost += penalty * s
+                cost += self._penalty * s
                 g_con.append(vH - bound - s)
             else:
                 g_con.append(vH - bound)
@@ -188,21 +314,9 @@ class Ocp:
         self._lbw, self._ubw = np.concatenate(lbw), np.concatenate(ubw)
         self._lbg = np.concatenate(lbg) if lbg else np.zeros(0)
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
-        nlp = {
-            "x": ca.vertcat(*w),
-            "p": p,
-            "f": cost,
-            "g": ca.vertcat(*g_con) if g_con else sym(0, 1),
-        }
         tag = "".join(c if c.isalnum() else "_" for c in self.problem)
         # called through NumericFunction: CasADi's own argument conversion was ~140 us of
         # a ~190 us SQP solve of the paper's OCP
-        self._ipopt = NumericFunction(ca.nlpsol(f"{tag}_ipopt", "ipopt", nlp, _IPOPT_OPTS))
-        self._sqp = (
-            NumericFunction(ca.nlpsol(f"{tag}_sqp", "sqpmethod", nlp, _SQP_OPTS))
-            if solver == "sqp"
-            else None
-        )
         self._traj = NumericFunction(
             ca.Function(
                 f"{tag}_traj",
@@ -212,36 +326,66 @@ class Ocp:
                 ["x", "vH", "cost"],
             )
         )
+        return {
+            "tag": tag,
+            "main": {
+                "x": ca.vertcat(*w),
+                "p": p,
+                "f": cost,
+                "g": ca.vertcat(*g_con) if g_con else sym(0, 1),
+            },
+            "phase1": {
+                "x": ca.vec(U),
+                "p": p,
+                "f": vH,
+                "g": ca.vertcat(*g_con[:n_state_con]) if n_state_con else sym(0, 1),
+            },
+        }
 
-    def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
-        """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
+    @functools.cached_property
+    def _sqp(self) -> NumericFunction:
+        nlp = self._nlp
+        return NumericFunction(ca.nlpsol(f"{nlp['tag']}_sqp", "sqpmethod", nlp["main"], _SQP_OPTS))
 
-        ``warm``: an initial guess for ``u`` (H, m) or None for a cold start (u = 0).
-        """
-        p = np.concatenate([np.asarray(xi, float).reshape(-1), [bound, float(t)]])
-        t_start = time.perf_counter_ns()
-        # x'x in Python floats: overflow gives inf without numpy's warning machinery (a
-        # third of the cost), and the check runs on every solve
-        if not math.isfinite(sum(v * v for v in p[: self.n].tolist())):
-            # a diverged state (inf, nan, or |x| past ~1e154, where V overflows): no solver
-            # can do anything with it, and CasADi would log a warning per function call
-            return self._failed(p, t_start)
+    @functools.cached_property
+    def _ipopt(self) -> NumericFunction:
+        """Built on first use: the reference solver, and the fallback SQP rarely needs
+        (~3 ms to build and 3.4 MiB of RSS for the plugin)."""
+        nlp = self._nlp
+        return NumericFunction(ca.nlpsol(f"{nlp['tag']}_ipopt", "ipopt", nlp["main"], _IPOPT_OPTS))
+
+    @functools.cached_property
+    def _phase1(self) -> NumericFunction:
+        nlp = self._nlp
+        return NumericFunction(
+            ca.nlpsol(f"{nlp['tag']}_phase1", "sqpmethod", nlp["phase1"], _SQP_OPTS)
+        )
+
+    def _solve_nlp(self, p: np.ndarray, bound: float, warm, t_start: int) -> OcpSolution:
+        self._nlp  # noqa: B018 - the bounds below are set when it is built
         w0 = self._initial(warm)
-        used, iters, ev = "sqp", 0, None
-        if self._sqp is not None:
-            r = self._sqp(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
-            st = self._sqp.stats()
-            iters = int(st.get("iter_count", 0))
+        used, iters, ev, success = "sqp", 0, None, False
+        if self.path in ("nlp", "qcqp") and self.contraction and not self.soft:
+            decided = self._decide(w0, p, bound, t_start)
+            if isinstance(decided, OcpSolution):
+                return decided
+            starts, iters = decided
+        else:
+            starts = [w0] if self.solver_name == "sqp" else []
+        for w in starts:
+            r = self._sqp(w, p, self._lbw, self._ubw, self._lbg, self._ubg)
+            st = _stats(self._sqp)
+            iters += int(st.get("iter_count", 0))
             ev = self._evaluate(r, p, bound)
             # SQP may stall *at* the optimum short of tol_du ("search direction too small"):
             # such a point is accepted only if it passes the primal feasibility check.
             success = (bool(st["success"]) or st["return_status"] == _STALLED) and ev.feasible
-        else:
-            success = False
+            if success:
+                break
         if not success:
-            used = "ipopt" if self._sqp is None else "sqp+ipopt"
+            used = "ipopt" if self.solver_name == "ipopt" else "sqp+ipopt"
             r = self._ipopt(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
-            st = self._ipopt.stats()
+            st = _stats(self._ipopt)
             iters += int(st.get("iter_count", 0))
             ev = self._evaluate(r, p, bound)
             # IPOPT too may stop at the optimum short of its tolerance: same rule as for SQP
@@ -267,7 +411,61 @@ class Ocp:
             trajectory=self._states(p),
         )
 
-    def _failed(self, p: np.ndarray, t_start: int) -> OcpSolution:
+    def _decide(self, w0: np.ndarray, p: np.ndarray, bound: float, t_start: int):
+        """The phase-1 step of the general path: the SQP starts to try, with the phase-1
+        iterations, or the infeasible solution when the phase-1 minimum exceeds the bound.
+
+        A start that meets the contraction (and any state box) is a witness: no phase-1.
+        """
+        tol = self._tol(bound)
+        nu = self.m * self.H
+        if self._witness(w0[:nu], p, bound + tol):
+            return [w0], 0
+        r = self._phase1(w0[:nu], p, self._lbw[:nu], self._ubw[:nu], *self._state_g())
+        st = _stats(self._phase1)
+        iters = int(st.get("iter_count", 0))
+        w1 = np.asarray(r["x"], float).reshape(-1)
+        u1 = np.clip(w1, self._lbw[:nu], self._ubw[:nu])
+        x1, v_min, cost = self._traj(u1, p).values()
+        converged = bool(st["success"]) or st["return_status"] == _STALLED
+        in_box = bool(np.all(np.abs(w1 - u1) <= FEAS_TOL * np.maximum(1.0, np.abs(w1))))
+        if not (converged and in_box and np.isfinite(x1).all() and self._in_state_box(x1)):
+            return [w0], iters  # no verdict: the main solve (and IPOPT) decide, as before
+        v_min, cost = float(v_min[0]), float(cost[0])
+        if v_min <= bound + tol:
+            start = w0.copy()
+            start[:nu] = u1
+            return [w0, start], iters
+        return OcpSolution(
+            u=u1.reshape(self.H, self.m),
+            cost=cost,
+            status=SolveStatus.INFEASIBLE_TAIL,
+            iterations=iters,
+            solve_time_ns=time.perf_counter_ns() - t_start,
+            slack=bound - v_min,
+            problem=self.problem,
+            solver="sqp-phase1",
+            trajectory=self._states(p),
+        )
+
+    def _witness(self, u: np.ndarray, p: np.ndarray, limit: float) -> bool:
+        x, vH, _ = self._traj(u, p).values()
+        return bool(vH[0] <= limit and np.isfinite(x).all() and self._in_state_box(x))
+
+    def _state_g(self) -> tuple[np.ndarray, np.ndarray]:
+        k = self.n * self.H if self.state_bounds else 0
+        return self._lbg[:k], self._ubg[:k]
+
+    def _in_state_box(self, x_flat: np.ndarray) -> bool:
+        """Whether the predicted ``x_1 .. x_H`` (the traj output, column-major) are in the box."""
+        if not self.state_bounds:
+            return True
+        xs = x_flat.reshape((self.H + 1, self.n), order="F")[1:].reshape(-1)
+        lo, hi = self._state_g()
+        tol = FEAS_TOL * np.maximum(1.0, np.abs(xs))
+        return bool(((xs >= lo - tol) & (xs <= hi + tol)).all())
+
+    def _failed(self, xi: np.ndarray, bound: float, t: int, t_start: int) -> OcpSolution:
         return OcpSolution(
             u=np.full((self.H, self.m), np.nan),
             cost=math.nan,
@@ -277,7 +475,7 @@ class Ocp:
             slack=-math.inf if self.contraction else math.inf,
             problem=self.problem,
             solver="none",
-            trajectory=self._states(p),
+            trajectory=lambda u: np.full((self.H + 1, self.n), np.nan),
         )
 
     def _evaluate(self, r, p: np.ndarray, bound: float) -> _Point:
@@ -296,6 +494,9 @@ class Ocp:
         cost -= self._penalty * s
         slack = -(g[-1] + s) if self.contraction else math.inf
         feasible = bool(np.isfinite(w).all() and np.isfinite(g).all())
+        if feasible:  # qrqp has returned points outside the box as solved: no solution
+            tol_u = FEAS_TOL * np.maximum(1.0, np.abs(w[:nu]))
+            feasible = bool(np.all(np.abs(w[:nu] - u.reshape(-1)) <= tol_u))
         if feasible and self.contraction and not self.soft:
             feasible = slack >= -self._tol(bound)
         if feasible and self.state_bounds:
@@ -321,6 +522,29 @@ class Ocp:
             k = min(uw.size, self.m * self.H)
             w0[:k] = uw[:k]
         return np.clip(w0, self._lbw, self._ubw)
+
+
+def _stats(solver: NumericFunction) -> dict:
+    """The solver's statistics; a failed solve when CasADi cannot produce them (sqpmethod
+    stopping at iteration 0 raised "basic_string: construction from null is not valid")."""
+    try:
+        return solver.stats()
+    except RuntimeError as exc:
+        log.debug("no statistics from %s: %s", solver.function.name(), exc)
+        return {"success": False, "return_status": "no statistics", "iter_count": 0}
+
+
+def _condensed(g, V, n: int, m: int, H: int, u_min: np.ndarray, u_max: np.ndarray):
+    """The condensed solver of this OCP, or None when it is not linear-quadratic."""
+    from controller_node.qcqp import condensed, linear_quadratic
+
+    lq = linear_quadratic(g, V, n, m)
+    if lq is None:
+        return None
+    try:
+        return condensed(*lq, H, terminal_weight=TERMINAL_WEIGHT, u_min=u_min, u_max=u_max)
+    except np.linalg.LinAlgError:  # Q not numerically positive definite: the general path
+        return None
 
 
 def _is_sx(f: ca.Function) -> bool:

@@ -42,6 +42,10 @@ def make_ocp(H, *, contraction, solver="sqp", **kw):
     return Ocp(g=model.g, V=V, n=3, m=1, H=H, contraction=contraction, solver=solver, **kw)
 
 
+# the condensed path (auto, for this linear model), the general NLP path, IPOPT alone
+PATHS = [{}, {"method": "nlp"}, {"solver": "ipopt"}]
+
+
 def least_squares(xi, H):
     """Closed-form minimiser of sum_{i<H} V(x_i) + w V(x_H) for the linear model."""
     Phi = np.vstack([np.linalg.matrix_power(A, i) for i in range(1, H + 1)])
@@ -54,24 +58,34 @@ def least_squares(xi, H):
 
 
 @pytest.mark.parametrize("H", [1, 3, 6])
-@pytest.mark.parametrize("solver", ["sqp", "ipopt"])
-def test_unconstrained_ocp3_matches_least_squares(H, solver):
-    sol = make_ocp(H, contraction=False, solver=solver).solve(X0)
+@pytest.mark.parametrize("path", PATHS)
+def test_unconstrained_ocp3_matches_least_squares(H, path):
+    sol = make_ocp(H, contraction=False, **path).solve(X0)
     assert sol.status == SolveStatus.OPTIMAL
     np.testing.assert_allclose(sol.u.ravel(), least_squares(X0, H), rtol=1e-6, atol=1e-7)
 
 
-def test_ocp1_with_inactive_contraction_matches_least_squares():
+def test_the_condensed_path_is_exact():
+    """Against the closed form, to rounding (the SQP path stops at its tolerances)."""
+    for H in (1, 3, 6):
+        sol = make_ocp(H, contraction=False).solve(X0)
+        assert sol.solver == "qcqp"
+        np.testing.assert_allclose(sol.u.ravel(), least_squares(X0, H), rtol=1e-11, atol=1e-12)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_ocp1_with_inactive_contraction_matches_least_squares(path):
     # From X0 the unconstrained optimum already contracts: the constraint is inactive.
-    sol = make_ocp(6, contraction=True).solve(X0, bound=0.9 * X0 @ P @ X0)
+    sol = make_ocp(6, contraction=True, **path).solve(X0, bound=0.9 * X0 @ P @ X0)
     assert sol.status == SolveStatus.OPTIMAL and sol.slack > 0.1
     np.testing.assert_allclose(sol.u.ravel(), least_squares(X0, 6), rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("bound_factor", [0.9, 0.2, 0.01])
-def test_last_input_is_the_argmin_of_V_at_the_block_end(bound_factor):
+def test_last_input_is_the_argmin_of_V_at_the_block_end(bound_factor, path):
     """The documented choice: u_{M-1} = argmin_u V(A x_{M-1} + B u), active constraint or not."""
-    ocp = make_ocp(3, contraction=True)
+    ocp = make_ocp(3, contraction=True, **path)
     sol = ocp.solve(X0, bound=bound_factor * X0 @ P @ X0)
     assert sol.status == SolveStatus.OPTIMAL
     x_last = sol.x[-2]
@@ -89,20 +103,65 @@ def test_sqp_and_ipopt_agree_with_active_contraction():
     np.testing.assert_allclose(a.u, b.u, rtol=1e-5, atol=1e-6)
 
 
-def test_infeasible_contraction_is_a_status_not_an_exception():
+@pytest.mark.parametrize("path", PATHS)
+def test_infeasible_contraction_is_a_status_not_an_exception(path):
     # Two steps cannot reach V = 0 from a generic state of a 3-state plant.
-    sol = make_ocp(2, contraction=True).solve(X0, bound=0.0)
+    sol = make_ocp(2, contraction=True, **path).solve(X0, bound=0.0)
     assert sol.status == SolveStatus.INFEASIBLE_TAIL
     assert sol.slack < 0
 
 
-def test_soft_contraction_reports_violation():
-    sol = make_ocp(2, contraction=True, soft=True, penalty=1e3).solve(X0, bound=0.0)
+@pytest.mark.parametrize("path", [{}, {"method": "nlp"}])
+def test_infeasibility_is_decided_by_the_phase1_least_squares(path):
+    """min_u V(x_2) from X0 in closed form (least squares on the reachable part): the
+    verdict is that value against the bound, with u its minimiser, and no IPOPT."""
+    ocp = make_ocp(2, contraction=True, **path)
+    sol = ocp.solve(X0, bound=0.0)
+    L = np.linalg.cholesky(P)
+    C = np.hstack([A @ B, B])
+    r = L.T @ np.linalg.matrix_power(A, 2) @ X0
+    u = np.linalg.lstsq(L.T @ C, -r, rcond=None)[0]
+    v_min = float(np.sum((r + L.T @ C @ u) ** 2))
+    assert sol.status == SolveStatus.INFEASIBLE_TAIL
+    assert sol.solver in ("qcqp-phase1", "sqp-phase1")
+    assert sol.slack == pytest.approx(-v_min, rel=1e-7)
+    x2 = sol.x[-1]
+    assert x2 @ P @ x2 == pytest.approx(v_min, rel=1e-7)
+    assert "_ipopt" not in ocp.__dict__  # never built
+    # just above the least V(x_2) the problem is feasible
+    ok = ocp.solve(X0, bound=1.001 * v_min)
+    assert ok.status == SolveStatus.OPTIMAL and ok.slack >= -1e-7
+
+
+def test_the_old_path_asks_ipopt_to_conclude_infeasibility():
+    sol = make_ocp(2, contraction=True, method="sqp-ipopt").solve(X0, bound=0.0)
+    assert sol.status == SolveStatus.INFEASIBLE_TAIL and sol.solver == "sqp+ipopt"
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_soft_contraction_reports_violation(path):
+    sol = make_ocp(2, contraction=True, soft=True, penalty=1e3, **path).solve(X0, bound=0.0)
     assert sol.status == SolveStatus.INFEASIBLE_SOFT and np.isfinite(sol.u).all()
 
 
-def test_input_box_respected():
-    sol = make_ocp(6, contraction=False, u_min=[-0.5], u_max=[0.5]).solve(X0)
+@pytest.mark.parametrize("path", PATHS)
+def test_soft_solution_is_the_penalised_minimiser(path):
+    """Violated, the soft problem minimises J + penalty V(x_H): a linear least squares."""
+    penalty = 1e3
+    sol = make_ocp(2, contraction=True, soft=True, penalty=penalty, **path).solve(X0, bound=0.0)
+    Phi = np.vstack([np.linalg.matrix_power(A, i) for i in (1, 2)])
+    Gam = np.zeros((6, 2))
+    Gam[0:3, 0], Gam[3:6, 0], Gam[3:6, 1] = B.ravel(), (A @ B).ravel(), B.ravel()
+    W = np.kron(np.diag([1.0, TERMINAL_WEIGHT + penalty]), P)
+    u = -np.linalg.solve(Gam.T @ W @ Gam, Gam.T @ W @ Phi @ X0)
+    np.testing.assert_allclose(sol.u.ravel(), u, rtol=1e-6, atol=1e-7)
+    x2 = sol.x[-1]
+    assert sol.slack == pytest.approx(-(x2 @ P @ x2), rel=1e-9)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_input_box_respected(path):
+    sol = make_ocp(6, contraction=False, u_min=[-0.5], u_max=[0.5], **path).solve(X0)
     assert sol.ok and np.all(np.abs(sol.u) <= 0.5 + 1e-9)
     assert np.isclose(np.abs(sol.u).max(), 0.5)  # the unconstrained optimum had |u0| ~ 4
 
@@ -204,3 +263,104 @@ def test_a_diverged_state_fails_at_once_without_calling_the_solver(x0, capfd):
     assert "CasADi" not in "".join(capfd.readouterr())
     # the same call from a normal state still solves
     assert ocp.solve(X0, bound=10.0).ok
+
+
+# ----------------------------------------------------------------------------- general path
+
+
+def pendulum_ocp(H, **kw):
+    """The pendulum of scenarios/three-loops.toml, |u| <= 1, V = 2 x0^2 + x0 x1 + x1^2 / 2."""
+    x, u, t = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("t")
+    f = ca.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * (9.81 * ca.sin(x[0]) - 0.2 * x[1] + u[0]))
+    g = ca.Function("pendulum", [x, u, t], [f])
+    V = ca.Function("V", [x], [V_pend(x)])
+    return Ocp(g=g, V=V, n=2, m=1, H=H, contraction=True, u_min=[-1.0], u_max=[1.0], **kw)
+
+
+def V_pend(x) -> float:
+    return 2 * x[0] ** 2 + x[0] * x[1] + 0.5 * x[1] ** 2
+
+
+def test_nonlinear_infeasibility_is_decided_by_the_phase1_sqp():
+    """One step from (0.4, 0) with |u| <= 1: x1 = (0.4, 0.1 (9.81 sin 0.4 + u)), and V(x1)
+    increases in u on the box, so its least value is at u = -1 (above the bound 0.16)."""
+    ocp = pendulum_ocp(1)
+    assert ocp.path == "nlp"
+    xi = np.array([0.4, 0.0])
+    sol = ocp.solve(xi, bound=0.5 * V_pend(xi))
+    v_min = V_pend([0.4, 0.1 * (9.81 * math.sin(0.4) - 1.0)])
+    assert sol.status == SolveStatus.INFEASIBLE_TAIL and sol.solver == "sqp-phase1"
+    np.testing.assert_allclose(sol.u, [[-1.0]], atol=1e-9)
+    assert sol.slack == pytest.approx(0.5 * V_pend(xi) - v_min, rel=1e-9)
+    assert "_ipopt" not in ocp.__dict__
+
+
+def test_nonlinear_feasible_solves_agree_with_ipopt():
+    """Same status, cost to 1e-8 and inputs to 1e-4: the last input's curvature is only
+    TERMINAL_WEIGHT, so a cost 4e-10 above the optimum moved it by 2.5e-5 (SQP stopped on
+    its bound, IPOPT 2.5e-5 inside; elsewhere IPOPT stopped 8e-5 inside a bound)."""
+    ref = pendulum_ocp(3, solver="ipopt")
+    ocp = pendulum_ocp(3)
+    rng = np.random.default_rng(2)
+    seen = set()
+    for _ in range(40):
+        xi = rng.uniform(-0.5, 0.5, size=2)
+        bound = rng.uniform(0.05, 0.9) * V_pend(xi)
+        a, b = ocp.solve(xi, bound=bound), ref.solve(xi, bound=bound)
+        seen.add(a.solver)
+        assert a.status == b.status
+        if a.ok:
+            np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-4)
+            assert a.cost == pytest.approx(b.cost, rel=1e-8, abs=1e-10)
+    assert seen <= {"sqp", "sqp-phase1"} and "_ipopt" not in ocp.__dict__
+
+
+def test_a_start_that_meets_the_contraction_spares_the_phase1():
+    ocp = pendulum_ocp(3)
+    xi = np.array([-0.2, 0.3])
+    first = ocp.solve(xi, bound=0.8 * V_pend(xi))
+    assert first.ok and "_phase1" in ocp.__dict__  # the cold start u = 0 was no witness
+    del ocp.__dict__["_phase1"]
+    again = ocp.solve(xi, bound=0.8 * V_pend(xi), warm=first.u)
+    assert again.ok and "_phase1" not in ocp.__dict__
+    np.testing.assert_allclose(again.u, first.u, atol=1e-8)
+
+
+# ----------------------------------------------------------------------------- solver failures
+
+
+def test_sqp_rejects_a_qp_point_outside_the_input_box():
+    """sqpmethod + qrqp stopped ("search direction too small") at u_0 = -3.98 with the box
+    [-3, 3] on this problem; clipped, that point was accepted as optimal, 41 below the true
+    optimum's cost. It is no solution now: IPOPT re-solves, and agrees with the condensed
+    path."""
+    kw = dict(contraction=True, u_min=[-3.0], u_max=[3.0])
+    xi = np.array([-8.0, 6.0, 0.0])
+    bound = float(xi @ P @ xi)
+    sol = make_ocp(6, method="nlp", **kw).solve(xi, bound=bound)
+    ref = make_ocp(6, solver="ipopt", **kw).solve(xi, bound=bound)
+    exact = make_ocp(6, **kw).solve(xi, bound=bound)
+    assert sol.solver == "sqp+ipopt" and sol.status == ref.status == SolveStatus.OPTIMAL
+    np.testing.assert_allclose(sol.u, ref.u, atol=1e-12)
+    assert sol.cost == pytest.approx(287.537075, rel=1e-8)
+    assert exact.solver == "qcqp"
+    np.testing.assert_allclose(exact.u, ref.u, atol=1e-6)
+
+
+def test_sqp_without_statistics_is_a_failed_solve_not_a_crash():
+    """On this two-input model sqpmethod stops at iteration 0 and its ``stats()`` raises
+    RuntimeError ("basic_string: construction from null is not valid"), which crashed the
+    solve; now it is an SQP failure and IPOPT re-solves."""
+    A2 = np.array([[0.71, 1.49], [-0.476, 0.047]])
+    B2 = np.array([[0.393, -1.455], [0.117, -0.09]])
+    P2 = np.array([[0.761, -0.264], [-0.264, 0.901]])
+    x, u, t = ca.SX.sym("x", 2), ca.SX.sym("u", 2), ca.SX.sym("t")
+    g = ca.Function("g", [x, u, t], [ca.mtimes(ca.DM(A2), x) + ca.mtimes(ca.DM(B2), u)])
+    V = ca.Function("V", [x], [ca.bilin(ca.DM(P2), x, x)])
+    kw = dict(g=g, V=V, n=2, m=2, H=5, contraction=True, u_min=[-3.0] * 2, u_max=[3.0] * 2)
+    xi = np.array([-0.21, 1.272])
+    bound = 0.5 * float(xi @ P2 @ xi)
+    sol = Ocp(method="nlp", **kw).solve(xi, bound=bound)
+    ref = Ocp(solver="ipopt", **kw).solve(xi, bound=bound)
+    assert sol.solver == "sqp+ipopt" and sol.status == ref.status == SolveStatus.OPTIMAL
+    np.testing.assert_allclose(sol.u, ref.u, atol=1e-12)
