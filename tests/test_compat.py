@@ -3,7 +3,10 @@ the code of commit 83c7658 recorded (tests/data/README.md)."""
 
 from __future__ import annotations
 
+import csv
+import io
 import json
+import math
 from pathlib import Path
 
 from busutil import export_csv, simulate_csv
@@ -15,8 +18,34 @@ ROOT = Path(__file__).resolve().parents[1]
 OLD_RR = DATA / "round-robin-12-v0.mcap"
 
 
+# The recording was made with the SQP solver of its day, which stopped at a tolerance; the
+# exact QCQP path of controller_node/qcqp.py moves the states it computes by up to ~1e-9.
+STATE_TOL = 1e-7
+
+
+def _rows(text: str) -> list[list[str]]:
+    return list(csv.reader(io.StringIO(text)))
+
+
+def _same_cell(old: str, new: str) -> bool:
+    try:
+        a, b = float(old), float(new)
+    except ValueError:
+        return old == new
+    return math.isclose(a, b, rel_tol=STATE_TOL, abs_tol=STATE_TOL)
+
+
 def test_old_recording_exports_what_simulate_computes_today() -> None:
-    assert export_csv(OLD_RR) == simulate_csv(ROOT / "scenarios" / "round-robin.toml", 12)
+    old = _rows(export_csv(OLD_RR))
+    new = _rows(simulate_csv(ROOT / "scenarios" / "round-robin.toml", 12))
+    assert old[0] == new[0] and len(old) == len(new) > 30
+    bad = [
+        (i, o, n)
+        for i, (ro, rn) in enumerate(zip(old, new, strict=True))
+        for o, n in zip(ro, rn, strict=True)
+        if not _same_cell(o, n)
+    ]
+    assert not bad, bad[:5]
 
 
 def test_old_recording_inspects(capsys) -> None:

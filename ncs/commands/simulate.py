@@ -32,7 +32,8 @@ def register(sub) -> None:
         "--solver",
         choices=("sqp", "ipopt"),
         default="sqp",
-        help="NLP solver (default sqp: sqpmethod+qrqp with IPOPT fallback)",
+        help="solver (default sqp: the exact condensed QCQP for linear models with quadratic V, "
+        "else sqpmethod with a phase-1 and IPOPT for what SQP fails on; ipopt: IPOPT alone)",
     )
     s.add_argument("--no-progress", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)

@@ -129,7 +129,12 @@ def register(subparsers) -> None:
         default=64,
         help="sampled states for certification when no exact formula applies (64)",
     )
-    p.add_argument("--solver", choices=("sqp", "ipopt"), default="sqp", help="NLP solver (sqp)")
+    p.add_argument(
+        "--solver",
+        choices=("sqp", "ipopt"),
+        default="sqp",
+        help="solver, as for ncs simulate (default sqp)",
+    )
     p.add_argument("--no-record", action="store_true", help="no MCAP (or CSV) per point")
     p.add_argument("--no-plot", action="store_true", help="no summary PNG")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
