@@ -227,7 +227,7 @@ class Ocp:
         used, iters, ev = "sqp", 0, None
         if self._sqp is not None:
             r = self._sqp(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
-            st = self._sqp.stats()
+            st = _stats(self._sqp)
             iters = int(st.get("iter_count", 0))
             ev = self._evaluate(r, p, bound)
             # SQP may stall *at* the optimum short of tol_du ("search direction too small"):
@@ -238,7 +238,7 @@ class Ocp:
         if not success:
             used = "ipopt" if self._sqp is None else "sqp+ipopt"
             r = self._ipopt(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
-            st = self._ipopt.stats()
+            st = _stats(self._ipopt)
             iters += int(st.get("iter_count", 0))
             ev = self._evaluate(r, p, bound)
             # IPOPT too may stop at the optimum short of its tolerance: same rule as for SQP
@@ -318,6 +318,19 @@ class Ocp:
             k = min(uw.size, self.m * self.H)
             w0[:k] = uw[:k]
         return np.clip(w0, self._lbw, self._ubw)
+
+
+def _stats(fn: NumericFunction) -> dict:
+    """The solver's statistics, or an unsuccessful stand-in when CasADi cannot give them.
+
+    CasADi 3.8's sqpmethod raised "basic_string: construction from null is not valid"
+    from ``stats()`` after some failed solves (a cubic plant, ``tests/theory``): the solve
+    is then treated as unsuccessful, so the IPOPT fallback and its verdict decide.
+    """
+    try:
+        return fn.stats()
+    except RuntimeError as exc:
+        return {"success": False, "return_status": f"stats unavailable: {exc}", "iter_count": 0}
 
 
 def _is_sx(f: ca.Function) -> bool:

@@ -250,3 +250,60 @@ def test_alg1_contracts_from_small_states_too(case):
     v = [V(P, xi) for xi in r.x[::M]]
     for k in range(len(v) - 1):
         assert v[k + 1] <= c * v[k] * (1 + 1e-9), (case, k, v[k], v[k + 1])
+
+
+# --------------------------------------------------------------------------- regression
+
+STATS_CRASH = """
+[models.g]
+kind = "expr"
+m = 1
+f = ["-1.09375*x0 + 0.042067307692307696*x1 + -0.1665593629750273*u0 + -0.25*x0^3",
+     "0.0*x0 + -1.09375*x1 + -0.26441298872285585*u0 + 0.0*x0^3"]
+[[loops]]
+name = "a"
+model = "g"
+x0 = [0.34880396169463845, 0.3974889216822709]
+P = [[78921602.94461975, -58192614.174047746], [-58192614.174047746, 44458812.65836308]]
+c = 0.5
+algorithm = 1
+M = 3
+"""
+
+
+def test_ocp1_survives_a_solver_that_cannot_report_its_stats():
+    """Spec §4: the controller must never crash on a solve. Found by
+    ``test_alg1_on_a_cubic_plant_contracts_every_block``: from this state of a cubic plant
+    (its first block), CasADi's sqpmethod raised ``RuntimeError: basic_string:
+    construction from null is not valid`` from ``stats()`` after a failed solve, and the
+    exception escaped ``Ocp.solve`` (a controller process would have died). Now the SQP
+    attempt counts as unsuccessful and the IPOPT fallback decides.
+
+    What it decides here is fragile (a second finding, see the module docstring): with
+    the bound ``c V(x0)`` computed by numpy (244999.9999999993) IPOPT finds a plan on the
+    constraint; with CasADi's ``V`` (244999.99999999953, 1e-15 relative away) it declares
+    the problem infeasible with slack -3.4e5. The loop then applies the soft plan. So
+    this test asserts what must hold either way: a decision, and a report that matches
+    the plan (its slack equals ``bound - V(x_M)`` re-simulated in numpy).
+    """
+    r = run('[run]\nticks = 3\n[channel]\nschedule = "all"\n' + STATS_CRASH)["a"]
+    (p,) = [p for p in r.replies if p.stats]
+    lp = loads(STATS_CRASH).loops[0]
+    P = np.array(lp.P)
+    x = r.x[0]
+    for u in p.sequence.u:
+        x = np.array(
+            [
+                -1.09375 * x[0]
+                + 0.042067307692307696 * x[1]
+                - 0.1665593629750273 * u
+                - 0.25 * x[0] ** 3,
+                -1.09375 * x[1] - 0.26441298872285585 * u,
+            ]
+        )
+    bound = lp.c * V(P, r.x[0])
+    assert p.stats.slack == pytest.approx(bound - V(P, x), rel=1e-6, abs=FEAS_TOL * bound)
+    if p.stats.status == SolveStatus.OPTIMAL:
+        assert V(P, x) <= bound * (1 + FEAS_TOL)
+    else:
+        assert p.stats.status == SolveStatus.INFEASIBLE_SOFT and p.stats.slack < 0
