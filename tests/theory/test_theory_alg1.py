@@ -30,8 +30,8 @@ import pytest
 from hypothesis import event, given
 from hypothesis import strategies as st
 from theory_oracles import V, min_terminal, ocp_contractive, rollout, stage_cost
-from theory_runs import run, theory_settings
-from theory_sut import FEAS_TOL, TERMINAL_WEIGHT, ReplyKind, SolveStatus, loads
+from theory_runs import one_loop, run, theory_settings
+from theory_sut import FEAS_TOL, TERMINAL_WEIGHT, ReplyKind, SolveStatus, loads, loop_ocp
 from theory_systems import (
     System,
     cubic_systems,
@@ -42,7 +42,7 @@ from theory_systems import (
     unit_states,
 )
 
-V_FLOOR = 1e-6  # cubic plants: blocks are checked until V reaches it
+V_FLOOR = 1e-6  # cubic plants: V(x0) shrinks by this factor in the blocks checked
 MAX_TICKS = 600
 
 
@@ -131,36 +131,61 @@ def test_alg1_contracts_every_block_converges_and_beats_the_certifying_sequence(
     assert v[-M] <= 2 * s.c ** (blocks - 1) * v0 + FEAS_TOL / (1 - s.c)
 
 
-@theory_settings(12)
-@given(st.data())
-def test_alg1_on_a_cubic_plant_contracts_every_block(data):
+def test_alg1_on_a_cubic_plant_reports_every_block_honestly():
     """Spec §4 Algorithm 1 on a nonlinear plant, ``theory_systems.cubic_systems``, with
-    the ``M`` of the linearisation's exact certificate (the cubic terms change it by at
-    most one in these draws; ``M + 1`` is used so that it holds on ``V <= 1``): every
-    block solve is ``OPTIMAL`` and the plant (re-simulated in numpy with the cubic terms)
-    contracts, ``V(x((k+1)M)) <= c V(x(kM))`` to 1e-9 relative while ``V >= 1e-6``.
+    ``M`` one above the linearisation's exact certificate, ``x0`` at 0.7 times the sampled
+    level set, ``V`` scaled by 1e6 so that the bound stays >= 1 (relative tolerances),
+    until ``V`` has shrunk by 1e-6 or 600 ticks:
 
-    Assumption the spec does not state: the fs-CLF property of a nonlinear plant is
-    sampled on ``V = 1``; it is not scale invariant, so it says nothing by itself about
-    the smaller level sets the loop passes through. Here it is carried by the
-    linearisation's exact certificate (with one step to spare).
+    * the plant is the scenario's cubic model (``x(t+1)`` re-simulated in numpy);
+    * every block solved ``OPTIMAL`` contracts, ``V(x((k+1)M)) <= c V(x(kM))`` to
+      ``FEAS_TOL`` relative, on the re-simulated plant;
+    * every other block is reported (status not ``OPTIMAL``) with the slack of the plan
+      it applied, ``c V(x(kM)) - V(x_M)``, matching the re-simulation.
+
+    What the paper promises, every block ``OPTIMAL``, does not hold here: the solvers
+    miss feasible plans of these non-convex OCP-1s (finding, xfail below with a
+    witness). Assumption the spec does not state: Algorithm 1's guarantee needs OCP-1
+    solved to global feasibility; a local solver from a cold start gives no such
+    promise, and the fs-CLF property of a nonlinear plant (sampled on one level set) is
+    not scale invariant. Counted over the examples (asserted: some blocks are checked).
     """
-    s = data.draw(cubic_systems())
-    x0 = data.draw(unit_states(s.P, 1))[0] * 0.7  # V(x0) = 0.49, inside the sampled level
-    M = s.M + 1
-    blocks = min(blocks_until(s.c, V_FLOOR), MAX_TICKS // M)
-    r = alg1_run(s, x0, M, blocks)
-    check_block_structure(r, M, M * blocks)
-    for t in range(M * blocks - 1):
-        np.testing.assert_allclose(r.x[t + 1], s.g(r.x[t], r.u[t]), rtol=1e-12, atol=1e-15)
-    v = np.array([V(s.P, x) for x in r.x])
-    seqs = r.sequences()
-    for k in range(blocks - 1):
-        t0 = k * M
-        if v[t0] < V_FLOOR:
-            break
-        assert seqs[t0].stats.status == SolveStatus.OPTIMAL, (k, seqs[t0].stats, s.describe())
-        assert v[t0 + M] <= s.c * v[t0] * (1 + 1e-9), (k, v[t0 + M] / v[t0], s.describe())
+    counts = {"blocks": 0, "not optimal": 0, "diverged": 0}
+
+    @theory_settings(30)
+    @given(st.data())
+    def prop(data):
+        s = data.draw(cubic_systems())
+        x0 = data.draw(unit_states(s.P, 1))[0] * 0.7
+        s = s.scaled(1e6)
+        M = s.M + 1
+        blocks = min(blocks_until(s.c, V_FLOOR), MAX_TICKS // M)
+        r = alg1_run(s, x0, M, blocks)
+        check_block_structure(r, M, M * blocks)
+        finite = np.isfinite(r.x).all(axis=1)
+        for t in range(M * blocks - 1):
+            if finite[t + 1]:
+                np.testing.assert_allclose(r.x[t + 1], s.g(r.x[t], r.u[t]), rtol=1e-12, atol=1e-15)
+        v = np.array([V(s.P, x) if ok else np.inf for x, ok in zip(r.x, finite, strict=True)])
+        seqs = r.sequences()
+        for k in range(blocks - 1):
+            t0 = k * M
+            if not (np.isfinite(v[t0]) and np.isfinite(v[t0 + M])):
+                counts["diverged"] += 1
+                break
+            if s.c * v[t0] < 1.0:
+                break
+            counts["blocks"] += 1
+            stats = seqs[t0].stats
+            if stats.status == SolveStatus.OPTIMAL:
+                assert v[t0 + M] <= s.c * v[t0] * (1 + FEAS_TOL), (k, v[t0 + M] / v[t0])
+            else:
+                counts["not optimal"] += 1
+                assert stats.slack == pytest.approx(s.c * v[t0] - v[t0 + M], rel=1e-6)
+
+    prop()
+    print(f"Algorithm 1 on cubic plants, 30 examples: {counts}")
+    assert counts["blocks"] >= 100, counts
 
 
 # --------------------------------------------------------------------------- finding
@@ -250,6 +275,85 @@ def test_alg1_contracts_from_small_states_too(case):
     v = [V(P, xi) for xi in r.x[::M]]
     for k in range(len(v) - 1):
         assert v[k + 1] <= c * v[k] * (1 + 1e-9), (case, k, v[k], v[k + 1])
+
+
+CUBIC = System(
+    A=np.array(
+        [
+            [1.1111111111111112, 0.034722222222222224, 0.0],
+            [0.5555555555555556, 0.5555555555555556, 0.5555555555555556],
+            [0.5555555555555556, 0.5555555555555556, 0.5555555555555556],
+        ]
+    ),
+    B=np.array([[0.0], [1.0], [0.0]]),
+    P=np.array(
+        [
+            [533.9247900840681, 19.33244814097393, 2.7649532395837912],
+            [19.33244814097393, 2.5254845877429926, 0.9510664086065109],
+            [2.7649532395837912, 0.9510664086065109, 1.8925539301878882],
+        ]
+    ),
+    c=0.5,
+    M=3,
+    ratios={},
+    kind="riccati-linearisation",
+    cubic=((1, -0.25), (0, 0.0), (0, 0.0)),
+)
+CUBIC_X0 = np.array([0.030294095992377073, 0.0, 0.0])
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="finding: OCP-1 of a cubic plant reported infeasible although a witness "
+    "sequence contracts (non-convex; SQP and IPOPT from u = 0 both fail)",
+)
+def test_ocp1_of_a_cubic_plant_finds_a_plan_that_exists():
+    """Spec §3 OCP-1, §4 ("only then is a solve declared infeasible", ocp.py): a solve is
+    reported infeasible only if no contracting plan exists.
+
+    Counterexample (drawn by ``cubic_systems``, shrunk by hypothesis):
+    ``x0+ = 1.1111 x0 + 0.034722 x1 - 0.25 x1^3``, ``x1+ = 0.5556 (x0 + x1 + x2) + u``,
+    ``x2+ = 0.5556 (x0 + x1 + x2)`` (exact floats in ``CUBIC``), ``P`` from the
+    linearisation's Riccati equation times 1e6, ``c = 0.5``, ``M = 3``,
+    ``x0 = (0.030294095992377073, 0, 0)``, ``bound = c V(x0) = 2.45e5``. The witness
+    ``u = (0.600409, -0.742868, 0.000731)`` (found by a random search) reaches
+    ``V(x_3) = 0.37``, re-simulated here; the code reports ``INFEASIBLE_TAIL`` (SQP, then
+    IPOPT, from ``u = 0``), and Algorithm 1 then applies the soft plan, whose block ends
+    at ``V(x(3)) / V(x0) = 0.89`` instead of <= 0.5.
+    """
+    s = CUBIC.scaled(1e6)
+    bound = s.c * V(s.P, CUBIC_X0)
+    x = CUBIC_X0
+    for u in (0.600409, -0.742868, 0.000731):
+        x = s.g(x, np.array([u]))
+    assert V(s.P, x) <= 1e-5 * bound  # the witness: a plan exists, with room to spare
+    sol = loop_ocp(one_loop(s, M=3), 3, contraction=True, name="OCP-1").solve(CUBIC_X0, bound=bound)
+    assert sol.status == SolveStatus.OPTIMAL, (sol.status, sol.solver, sol.slack)
+
+
+@pytest.mark.xfail(
+    strict=True,
+    raises=AssertionError,
+    reason="finding: nominal Algorithm 1 on a cubic plant diverges to inf: OCP-1 reported "
+    "infeasible at t = 4, the soft fallback's plan (slack -7.6e94, u ~ 4e6) is applied",
+)
+def test_alg1_on_a_cubic_plant_never_applies_a_diverging_plan():
+    """Spec §4: an infeasible OCP-1 falls back to the soft-constrained problem "with a
+    large penalty"; the nominal loop must stay bounded (the paper: it contracts).
+
+    Counterexample: ``CUBIC`` as it was drawn (``P`` not scaled), ``M = 4``, the same
+    ``x0`` (``V(x0) = 0.49``). Block 0 contracts; at ``t = 4`` (``V = 0.078``) OCP-1 is
+    reported infeasible, although Algorithm 2's identical solve from a state 5e-10 away
+    finds a plan on the bound; the soft problem's plan, reported ``INFEASIBLE_SOFT``
+    with slack -7.6e94, has ``u = (2.97e5, -4.49e6, 2.03e6, 2.18e6)`` and is applied:
+    ``|x(8)| = 1.2e46``, ``x(12) = inf``, then ``SOLVER_FAILED`` on every block.
+    """
+    r = alg1_run(CUBIC, CUBIC_X0, 4, 4)
+    v = [V(CUBIC.P, x) for x in r.x[::4]]
+    assert np.isfinite(r.x).all(), np.abs(r.x).max(axis=1)
+    for k in range(len(v) - 1):
+        assert v[k + 1] <= CUBIC.c * v[k] * (1 + FEAS_TOL), (k, v)
 
 
 # --------------------------------------------------------------------------- regression

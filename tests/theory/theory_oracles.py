@@ -23,7 +23,8 @@ class OracleError(AssertionError):
 
 def V(P: np.ndarray, x: np.ndarray) -> float:
     x = np.asarray(x, float)
-    return float(x @ P @ x)
+    with np.errstate(over="ignore", invalid="ignore"):  # diverged loops give inf, not errors
+        return float(x @ P @ x)
 
 
 def ctrb_blocks(A: np.ndarray, B: np.ndarray, M: int) -> np.ndarray:

@@ -26,7 +26,7 @@ holds exactly the drawn numbers.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from hypothesis import assume
@@ -70,6 +70,12 @@ class System:
             f"A={self.A.tolist()}\nB={self.B.tolist()}\nP={self.P.tolist()}\nc={self.c!r} "
             f"M={self.M} kind={self.kind} cubic={self.cubic} ratios={self.ratios}"
         )
+
+    def scaled(self, k: float) -> System:
+        """The same system with ``V`` scaled by ``k`` (``P -> k P``): the spec §2 ratios,
+        the certified ``M`` and the minimisers of every OCP are unchanged, only the
+        numbers the solver sees are larger (see the absolute-tolerance finding)."""
+        return replace(self, P=self.P * k)
 
     def g(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The nominal dynamics in numpy (the oracle's copy of the scenario's model)."""
