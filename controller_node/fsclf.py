@@ -58,8 +58,6 @@ def alg3_horizon_bound(M: int, d: float, c: float) -> float | None:
     gamma = M * d / (1.0 - c)
     if gamma <= 1.0:
         return None
-    if gamma <= 2.0:
-        return 2.0  # ln(gamma - 1) <= 0: any N > 2 satisfies the bound
     return 2.0 + math.log(gamma - 1.0) / (math.log(gamma) - math.log(gamma - 1.0))
 
 
