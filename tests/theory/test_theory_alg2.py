@@ -172,7 +172,8 @@ def test_alg2_under_a_bounded_perturbation_checks_and_reports_every_update():
       reply, and the sequence sent is exactly the not yet applied tail of the last
       accepted plan; with ``soft``: status ``INFEASIBLE_SOFT``, the soft problem of the
       same horizon, and its objective (``sum V + w V(x_h) + penalty * violation``) no
-      worse than that of the least-squares sequence;
+      worse than that of the least-squares sequence (to 1e-6 relative: the penalty term
+      is not smooth, and SQP stopped 7e-8 above it in one draw);
     * the plant's state record carries the same status for the input it applied.
 
     Over all examples at least some updates must be infeasible (else the property says
@@ -252,7 +253,7 @@ def test_alg2_under_a_bounded_perturbation_checks_and_reports_every_update():
                     return stage_cost(s.P, xs) + w * vend + RHO * max(0.0, vend - bound)
 
                 u_ls, _ = min_terminal(s.A, s.B, s.P, h, x)
-                assert soft_objective(u) <= soft_objective(u_ls) * (1 + 1e-9)
+                assert soft_objective(u) <= soft_objective(u_ls) * (1 + 1e-6)
                 plan, plan_t0 = u, t
         event(f"fallback = {fallback}")
 

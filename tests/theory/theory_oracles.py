@@ -257,11 +257,32 @@ def rhc_gain(A, B, P, N: int, w: float) -> np.ndarray:
     element of OCP-3's minimiser of ``sum_{i<N} V(x_i) + w V(x_N)``, by dynamic programming
     (Riccati difference equation with stage weight ``P``, no input weight, terminal ``wP``);
     numerically stable for any ``N``, unlike single shooting."""
+    if w == 0 and N < 2:
+        raise OracleError("without a terminal weight OCP-3 needs N >= 2 (u_0 is free at N = 1)")
     S = w * P
     for _ in range(N - 1):
+        if w == 0 and not S.any():
+            Sn = P.copy()  # the last stage V(x_{N-1}) and nothing after it
+        else:
+            Sn = P + A.T @ S @ A - A.T @ S @ B @ np.linalg.solve(B.T @ S @ B, B.T @ S @ A)
+        Sn = 0.5 * (Sn + Sn.T)
+        converged = np.abs(Sn - S).max() <= 1e-13 * np.abs(Sn).max()
+        S = Sn
+        if converged:  # a fixed point (to 1e-13): every longer horizon gives this gain
+            break
+    return -np.linalg.solve(B.T @ S @ B, B.T @ S @ A)
+
+
+def rhc_gains(A, B, P, N_max: int, w: float) -> list[np.ndarray]:
+    """``[K_1, .., K_N_max]`` of ``rhc_gain`` in one pass (``K_N`` uses the value matrix of
+    ``N - 1`` stages, which the recursion passes through on its way)."""
+    out = []
+    S = w * P
+    for _ in range(N_max):
+        out.append(-np.linalg.solve(B.T @ S @ B, B.T @ S @ A))
         S = P + A.T @ S @ A - A.T @ S @ B @ np.linalg.solve(B.T @ S @ B, B.T @ S @ A)
         S = 0.5 * (S + S.T)
-    return -np.linalg.solve(B.T @ S @ B, B.T @ S @ A)
+    return out
 
 
 def rhc_value_limit(A, B, P, w: float, iters: int = 5000) -> np.ndarray:

@@ -8,7 +8,8 @@ Classes of systems (each property's docstring says which it covers):
   [0.3, 1.5]. ``c`` is drawn between the spec §2 ratios of a target block length and the
   one below, so that the smallest certified ``M`` spreads over 1-5. ``P`` solves a Riccati
   equation (LQR with random diagonal weights), a Lyapunov equation of the LQR closed loop,
-  or (stable ``A`` only) the Lyapunov equation of ``A`` itself; ``c`` in [0.05, 0.95].
+  of an unrelated stable matrix (then ``V`` need not be an ordinary CLF, as in spec §6),
+  or (stable ``A`` only) of ``A`` itself; ``c`` in [0.05, 0.95].
   Draws are rejected (``assume``) when badly conditioned: entries of the rescaled ``A``
   above 4, ``cond(B)`` above 20 (dependent inputs make the OCP minimisers non-unique),
   controllability Gramian condition number above 1e6, ``cond(P)`` above 1e4,
@@ -122,13 +123,19 @@ def dimensions(draw, n_range=(2, 5), m_range=(1, 2), max_M=MAX_M):
 
 
 @st.composite
-def lyapunov_P(draw, A, B):
-    """``P`` and how it was made: Riccati, Lyapunov of the LQR loop, Lyapunov of ``A``."""
+def lyapunov_P(draw, A, B, kinds=("riccati", "lyapunov-lqr", "lyapunov-other", "lyapunov-open")):
+    """``P`` and how it was made: Riccati, Lyapunov of the LQR loop, Lyapunov of ``A``, or
+    Lyapunov of an unrelated stable matrix ``F`` (then ``V`` is in general no 1-step CLF
+    of the plant: the first three always are, with rate ``ratio(1) < 1``)."""
     n, m = B.shape
-    kinds = ["riccati", "lyapunov-lqr"]
-    if spectral_radius(A) < 0.97:
-        kinds.append("lyapunov-open")
+    if spectral_radius(A) >= 0.97:
+        kinds = [k for k in kinds if k != "lyapunov-open"]
     kind = draw(st.sampled_from(kinds), label="P kind")
+    F = None
+    if kind == "lyapunov-other":
+        F0 = draw(hnp.arrays(float, (n, n), elements=unit_floats()), label="F0")
+        sr = spectral_radius(F0)
+        F = F0 * (0.9 / sr) if sr > 0.9 else F0
     q = np.diag(draw(hnp.arrays(float, n, elements=unit_floats(0.2, 2.0)), label="Q diag"))
     r = np.diag(draw(hnp.arrays(float, m, elements=unit_floats(0.1, 5.0)), label="R diag"))
     try:
@@ -137,6 +144,8 @@ def lyapunov_P(draw, A, B):
         elif kind == "lyapunov-lqr":
             K = lqr_gain(A, B, np.eye(n), r)
             P = dlyap(A - B @ K, q)
+        elif kind == "lyapunov-other":
+            P = dlyap(F, q)
         else:
             P = dlyap(A, q)
     except (OracleError, np.linalg.LinAlgError):
@@ -164,11 +173,17 @@ def certified_M(A, B, P, c) -> tuple[int, dict]:
 
 @st.composite
 def linear_systems(
-    draw, n_range=(2, 5), m_range=(1, 2), c_range=(0.05, 0.95), max_M=MAX_M, rho_range=(0.3, 1.6)
+    draw,
+    n_range=(2, 5),
+    m_range=(1, 2),
+    c_range=(0.05, 0.95),
+    max_M=MAX_M,
+    rho_range=(0.3, 1.6),
+    kinds=("riccati", "lyapunov-lqr", "lyapunov-other", "lyapunov-open"),
 ):
     n, m, M_t = draw(dimensions(n_range, m_range, max_M))
     A, B = draw(linear_parts(n, m, rho_range))
-    P, kind = draw(lyapunov_P(A, B))
+    P, kind = draw(lyapunov_P(A, B, kinds))
     # c drawn inside (ratio(M_t), ratio(M_t - 1)) ∩ c_range: still "c in (0, 1)", but so
     # that the target block length is the smallest certified one
     hi = min(c_range[1], spec_ratio(A, B, P, M_t - 1)) if M_t > 1 else c_range[1]
