@@ -24,11 +24,11 @@ from theory_sut import FEAS_TOL, TERMINAL_WEIGHT, SolveStatus
 from theory_systems import (
     System,
     cubic_systems,
+    disturbances,
     linear_systems,
     loop_toml,
     model_toml,
     scenario_toml,
-    unit_floats,
     unit_states,
 )
 
@@ -140,18 +140,6 @@ def test_alg2_equals_alg1_nominally_on_cubic_plants(data):
     su = block_scale(a1.u, M)[:T_ok] + sc
     du = np.abs(a2.u[:T_ok] - a1.u[:T_ok]).max(axis=1, initial=0.0)
     assert np.all(du <= 1e-8 * su), (du.max(), T_ok)
-
-
-@st.composite
-def disturbances(draw, n: int) -> list[str]:
-    """``a_i sin(t / p_i + phi_i)`` per state: bounded (``|a_i| <= 3``), deterministic."""
-    out = []
-    for i in range(n):
-        a = draw(unit_floats(-3.0, 3.0), label=f"a[{i}]")
-        p = draw(unit_floats(1.0, 8.0), label=f"p[{i}]")
-        phi = draw(unit_floats(0.0, 6.0), label=f"phi[{i}]")
-        out.append(f"{a!r}*sin(t/{p!r} + {phi!r})")
-    return out
 
 
 def test_alg2_under_a_bounded_perturbation_checks_and_reports_every_update():

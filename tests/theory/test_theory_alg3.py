@@ -180,8 +180,10 @@ def test_alg3_bound_conservativeness_table():
     ``rho(A + B K_N) < 1``, searched from 1), the smallest from which every larger ``N``
     up to 4x the bound is stable, and the smallest for which the code's closed loop (in
     ``simulate``, from a sampled ``x0`` on ``V = 1e6``, 200 ticks) converged
-    (``V < 1e-6 V(x0)``), searched ``N = 1 .. min(12, N_min + 1)`` ("-": none of those
-    converged within 200 ticks, i.e. ``rho(A + B K_N)`` close to 1).
+    (``V < 1e-6 V(x0)``), searched upwards from ``N_min - 1`` to ``min(12, N_min + 1)``
+    (every smaller ``N`` has ``rho >= 1``, and ``test_alg3_closed_loop_is_the_receding_
+    horizon_feedback`` shows the code's loop is that feedback; "-": none of those
+    converged within 200 ticks, ``rho`` close to 1, or ``N_min > 11``).
 
     Asserted: the smallest stable ``N`` is never above the bound (the theorem); the
     code's closed loop converges for a horizon exactly when ``rho(A + B K_N) < 1``, for
@@ -207,7 +209,7 @@ def test_alg3_bound_conservativeness_table():
         n_all = next(N for N in rhos if all(rhos[k] < 1.0 for k in rhos if k >= N))
         x0 = data.draw(unit_states(s.P, 1))[0] * 1e3
         n_sim = None
-        for N in range(1, min(12, n_min + 1) + 1):
+        for N in range(max(1, n_min - 1), min(12, n_min + 1) + 1):
             text = scenario_toml(
                 [model_toml("g", s)],
                 [loop_toml("a3", "g", s, x0=x0, algorithm=3, M=s.M, N=N)],

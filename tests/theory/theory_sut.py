@@ -9,6 +9,8 @@ it.
 
 from __future__ import annotations
 
+from busutil import export_csv, simulate_csv  # tests/busutil.py: stays where it is
+
 from controller_node.algorithms import loop_ocp, make_policy
 from controller_node.fsclf import (
     alg3_horizon_bound,
@@ -23,6 +25,8 @@ from schemas.messages import ControllerReply, ReplyKind, SolveStatus
 from schemas.scenario import loads
 
 __all__ = [
+    "export_csv",
+    "simulate_csv",
     "FEAS_TOL",
     "TERMINAL_WEIGHT",
     "ControllerReply",

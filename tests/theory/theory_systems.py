@@ -21,6 +21,9 @@ Classes of systems (each property's docstring says which it covers):
   takes its nonlinear, sampled path); ``P`` from the Riccati equation of the
   linearisation.
 
+* ``disturbances(n)``: a bounded, deterministic perturbation ``a_i sin(t / p_i + phi_i)``
+  per state, ``|a_i| <= 3``, as scenario expressions.
+
 Only numpy and hypothesis here; TOML floats are written with ``repr`` so that the scenario
 holds exactly the drawn numbers.
 """
@@ -232,6 +235,18 @@ def unit_states(draw, P: np.ndarray, count: int, label: str = "x0"):
         nz = np.linalg.norm(z)
         assume(nz > 1e-3)
         out.append(np.linalg.solve(L.T, z / nz))  # x = L^-T z/|z|  =>  x'Px = 1
+    return out
+
+
+@st.composite
+def disturbances(draw, n: int) -> list[str]:
+    """``a_i sin(t / p_i + phi_i)`` per state: bounded (``|a_i| <= 3``), deterministic."""
+    out = []
+    for i in range(n):
+        a = draw(unit_floats(-3.0, 3.0), label=f"a[{i}]")
+        p = draw(unit_floats(1.0, 8.0), label=f"p[{i}]")
+        phi = draw(unit_floats(0.0, 6.0), label=f"phi[{i}]")
+        out.append(f"{a!r}*sin(t/{p!r} + {phi!r})")
     return out
 
 
