@@ -12,13 +12,21 @@ squares), and OCP-1 solved through its KKT conditions (``theory_oracles.ocp_cont
 with the terminal weight the implementation documents for the non-unique last input,
 spec §3 note).
 
-Finding (xfail below): the contraction is enforced only down to an absolute scale. The
-solver's tolerances are absolute (``tol_du = 1e-8`` on the gradient, ``FEAS_TOL * max(1,
-bound)`` on the constraint), so from small states SQP stops at its cold start ``u = 0``
-and the point is accepted as ``OPTIMAL``: an unstable plant then drifts until the
-gradient exceeds 1e-8. The closed loop is practically, not asymptotically, stable.
+Findings (xfail below, strict, each with its counterexample):
 
-Runtime (2 shared cores): about 30 s for the file.
+1. The contraction is enforced only down to an absolute scale. The solver's tolerances
+   are absolute (``tol_pr = tol_du = 1e-8``, ``FEAS_TOL * max(1, bound)`` on the
+   constraint), so from small states SQP stops at its cold start ``u = 0``, or one step
+   short, and the point is accepted as ``OPTIMAL``: an unstable plant then drifts until
+   the gradient exceeds 1e-8. The closed loop is practically, not asymptotically, stable.
+   The properties above therefore check the relative statement where the bound is >= 1.
+2. On a cubic (non-convex) plant, OCP-1 is reported infeasible although a contracting
+   plan exists (witness re-simulated), and the soft fallback then applied a plan whose
+   own slack was -7.6e94: the nominal loop diverged to inf.
+3. (fixed, regression test) CasADi's sqpmethod raised from ``stats()``; the exception
+   escaped ``Ocp.solve``.
+
+Runtime (2 cores): about 7 s for the file, 20 s under load.
 """
 
 from __future__ import annotations
@@ -148,7 +156,8 @@ def test_alg1_on_a_cubic_plant_reports_every_block_honestly():
     witness). Assumption the spec does not state: Algorithm 1's guarantee needs OCP-1
     solved to global feasibility; a local solver from a cold start gives no such
     promise, and the fs-CLF property of a nonlinear plant (sampled on one level set) is
-    not scale invariant. Counted over the examples (asserted: some blocks are checked).
+    not scale invariant. Counted over the examples (asserted: at least 40 blocks are
+    checked; measured 87-123).
     """
     counts = {"blocks": 0, "not optimal": 0, "diverged": 0}
 
@@ -185,7 +194,7 @@ def test_alg1_on_a_cubic_plant_reports_every_block_honestly():
 
     prop()
     print(f"Algorithm 1 on cubic plants, 30 examples: {counts}")
-    assert counts["blocks"] >= 100, counts
+    assert counts["blocks"] >= 40, counts  # measured 87-123 (draws vary, see conftest)
 
 
 # --------------------------------------------------------------------------- finding
@@ -383,7 +392,7 @@ def test_ocp1_survives_a_solver_that_cannot_report_its_stats():
     exception escaped ``Ocp.solve`` (a controller process would have died). Now the SQP
     attempt counts as unsuccessful and the IPOPT fallback decides.
 
-    What it decides here is fragile (a second finding, see the module docstring): with
+    What it decides here is fragile (finding 2 of the module docstring): with
     the bound ``c V(x0)`` computed by numpy (244999.9999999993) IPOPT finds a plan on the
     constraint; with CasADi's ``V`` (244999.99999999953, 1e-15 relative away) it declares
     the problem infeasible with slack -3.4e5. The loop then applies the soft plan. So

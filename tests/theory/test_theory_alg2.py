@@ -9,7 +9,7 @@ plan, or (configurable) to a soft contraction constraint.
 Oracles: numpy re-simulation; OCP-2_h's feasibility in closed form (least squares:
 ``min_u V(x_h)``), its solution through its KKT conditions (``ocp_contractive``).
 
-Runtime (2 shared cores): about 40 s for the file.
+Runtime (2 cores): about 13 s for the file, 30 s under load.
 """
 
 from __future__ import annotations

@@ -23,8 +23,8 @@ plant it fails for long horizons, far below the horizons the theorem asks for: s
 example with ``N = 60`` (the bound is 1313) reports ``SOLVER_FAILED`` on every tick and
 the plant diverges, although ``K_60`` is stabilising (``rho = 0.448``).
 
-Runtime (2 shared cores): about 60 s for the file, of which the slow-marked table ~35 s
-and the slow xfail ~3 s.
+Runtime (2 cores): about 33 s for the file (75 s under load), of which the slow-marked
+table ~10 s and the slow xfail ~2 s.
 """
 
 from __future__ import annotations

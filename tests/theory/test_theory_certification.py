@@ -11,7 +11,7 @@ Oracles: the spec's formula evaluated literally with numpy (``theory_oracles.spe
 and, per state, OCP-1's feasibility problem in closed form (least squares:
 ``min_u V(x_M) = |(I - Q Q') L' A^M x_0|^2``). Neither calls the code under test.
 
-Runtime (2 shared cores): about 25 s for the file.
+Runtime (2 cores): about 21 s for the file.
 """
 
 from __future__ import annotations

@@ -1,0 +1,31 @@
+"""Issue 19, "the paper's guarantees as properties": one property per statement of
+../shared/spec/fsclf-mpc.md §2-§5, on systems drawn by hypothesis.
+
+=============================  ==========================================  =========
+file                           statement (spec section)                    runtime
+=============================  ==========================================  =========
+test_theory_certification.py   1. certification is exact (§2, §3 OCP-1)   ~21 s
+test_theory_alg1.py            2. Algorithm 1 contracts, converges, is     ~7 s
+                               optimal per block (§3 OCP-1, §4)
+test_theory_alg2.py            3. Algorithm 2 = Algorithm 1 nominally,     ~13 s
+                               4. under a perturbation (§3 OCP-2_h, §4)
+test_theory_alg3.py            5. Algorithm 3's theorem and bound (§4)     ~33 s
+test_theory_bus.py             6. lockstep bus = in-process (§5)           ~7 s
+=============================  ==========================================  =========
+
+Total measured 82 s on 2 cores (1 m 22 s wall), and 2.5-3.4 min while other work shared
+them; ``-m "not slow"`` leaves out the bus runs, the Algorithm 3 table and one slow xfail
+(about 60 s). The bus file is also marked ``integration``.
+
+Helpers, imported as top-level modules (pytest puts this folder on ``sys.path``):
+``theory_oracles`` (numpy-only closed forms), ``theory_systems`` (hypothesis strategies
+and scenario TOML), ``theory_runs`` (closed loops through ``simulate``, the settings
+profile), ``theory_sut`` (the one file that imports the code under test: update it when
+the packages move). Every property uses ``derandomize=True`` and no example database.
+That makes a run repeatable for the same set of imported modules only: hypothesis (since
+6.131) also draws, with probability 0.05, numeric constants found in the source of the
+local modules loaded so far, so running a file alone or inside the whole suite checks
+partly different examples (seen: 87 against 123 cubic blocks). No assertion depends on
+which. Findings are ``xfail(strict=True)`` on fixed counterexamples (in the docstrings),
+never on what hypothesis happens to draw.
+"""
