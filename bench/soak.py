@@ -19,12 +19,18 @@ From the recording (MCAP), after the run:
   started; the scheduler sleeps until the tick's time, so this is the clock's jitter plus any
   overrun of the previous tick);
 * late-reply lateness: the scheduler's own measure on its late-reply events (arrival minus
-  the reply deadline, ``deadline_fraction`` 0.5 of the period after the tick);
-* pipeline: the sender's stamp of each measurement, reply (taken when the controller starts
-  on the measurement) and plant state minus the stamp of its tick;
+  the reply deadline, ``[run] deadline_fraction`` of the period after the tick, default 1);
+* pipeline: the sender's stamp of each measurement and reply (taken when the controller
+  starts on the measurement) minus the stamp of its tick (a plant state is computed when the
+  loop's next Advance comes, at its next grant: not a deadline, so not reported);
+* deadline cuts: replies whose solve was cut at the end of its tick (``DEADLINE_CUT``);
 * recorder lag: the recorder's log time minus the sender's stamp.
 
 Percentiles are p50 / p95 / p99 / max in microseconds.
+
+Targets (issue 17), on 20 000 ticks of three loops: deadline misses at most 0.1 % of the
+ticks at 100 Hz and 1 % at 500 Hz; 1 kHz is reported as it is. ``--matrix`` runs 100, 500
+and 1000 Hz, each with one process per node and with ``--group``, and prints one table.
 """
 
 from __future__ import annotations
@@ -49,6 +55,9 @@ DEFAULT_SCENARIO = ROOT / "scenarios" / "soak.toml"
 # The recorder's share is bounded by construction: its FIFO pins at most 128 receive
 # batches of 64 KiB (8 MiB), plus one 1 MiB MCAP chunk and its zstd buffers.
 RSS_BOUND_MIB = 16.0
+# deadline misses allowed, as a fraction of the ticks, by tick period (issue 17)
+TARGET_MISS = {0.01: 0.001, 0.002: 0.01}
+MATRIX_PERIODS = (0.01, 0.002, 0.001)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -81,6 +90,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--group",
         action="store_true",
         help="all plants in one process and all controllers in another (ncs run --group)",
+    )
+    p.add_argument(
+        "--matrix",
+        action="store_true",
+        help="100, 500 and 1000 Hz, each with and without --group (--tick-period and "
+        "--group are then ignored); one table at the end",
     )
 
 
@@ -181,6 +196,7 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
         ControllerReply,
         Measurement,
         PlantState,
+        SolveStatus,
         Tick,
         decode,
     )
@@ -193,16 +209,20 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
     t0 = tick_stamp[0]
     lateness = [s - (t0 + t * period_ns) for t, s in tick_stamp.items()]
     counts = rec.summary_counts()
-    since_tick: dict[str, list[int]] = {"measurement": [], "reply": [], "state": []}
+    since_tick: dict[str, list[int]] = {"measurement": [], "reply": []}
     recorder_lag: list[int] = []
+    cuts = solves = 0
     classes = {"measurement": Measurement, "reply": ControllerReply, "state": PlantState}
     for kind, cls in classes.items():
         topics = [t for t in counts if t.endswith(f"/{kind}")]
         for _tp, _s, log_ns, data in rec.iter(topics, log_time_order=False):
             m = decode(cls, data)
             recorder_lag.append(log_ns - m.stamp_ns)
-            if m.t in tick_stamp:
+            if kind in since_tick and m.t in tick_stamp:
                 since_tick[kind].append(m.stamp_ns - tick_stamp[m.t])
+            if kind == "reply" and m.stats is not None:
+                solves += 1
+                cuts += m.stats.status == SolveStatus.DEADLINE_CUT
     causes: Counter[str] = Counter()
     by_loop: Counter[int] = Counter()
     late_ns = []
@@ -215,14 +235,8 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
         if ev.kind != ChannelEventKind.DEADLINE_MISS:
             continue
         by_loop[ev.loop] += 1
-        if "by the deadline" in ev.detail:
-            causes["no reply by the deadline"] += 1
-        elif "after the apply" in ev.detail:
-            causes["reply after the apply"] += 1
-        elif "arrived late" in ev.detail:
+        if "arrived late" in ev.detail:
             causes["reply late"] += 1
-        elif "did not report" in ev.detail:
-            causes["plant state after the tick"] += 1
         elif "never arrived" in ev.detail:
             causes["reply never arrived"] += 1
         else:
@@ -239,8 +253,8 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
         "late_reply_lateness": _pct(late_ns),
         "measurement_after_tick": _pct(since_tick["measurement"]),
         "reply_after_tick": _pct(since_tick["reply"]),
-        "state_after_tick": _pct(since_tick["state"]),
-        "states_after_tick_end": int(sum(1 for v in since_tick["state"] if v > period_ns)),
+        "solves": solves,
+        "deadline_cuts": cuts,
         "recorder_lag": _pct(recorder_lag),
         "recording_truncated": rec.truncated,
         "messages": int(sum(counts.values())),
@@ -248,6 +262,21 @@ def analyse(path: Path, run_id: str, period_ns: int) -> dict:
 
 
 def run(args: argparse.Namespace) -> dict:
+    """One soak, or with ``--matrix`` one per rate and layout (``{"matrix": [...]}``)."""
+    if not getattr(args, "matrix", False):
+        return run_one(args)
+    results = []
+    for period in MATRIX_PERIODS:
+        for group in (False, True):
+            one = argparse.Namespace(**{**vars(args), "tick_period": period, "group": group})
+            one.out = None
+            res = run_one(one)
+            print(report(res), flush=True)
+            results.append(res)
+    return {"matrix": results}
+
+
+def run_one(args: argparse.Namespace) -> dict:
     from bus.net import NetConfig, free_port, open_session
     from ncs.launch.launcher import launch
     from schemas import keys
@@ -281,7 +310,8 @@ def run(args: argparse.Namespace) -> dict:
         with session:
             subs = [
                 session.declare_subscriber(keys.every_node(run_id), obs.on_status),
-                session.declare_subscriber(keys.tick(run_id), obs.on_tick),
+                # Tick records go to the recorder only: the run starts with RunStart
+                session.declare_subscriber(keys.run_start(run_id), obs.on_tick),
                 session.declare_subscriber(keys.run_stop(run_id), obs.on_stop),
             ]
             obs.sampler(done)
@@ -318,6 +348,7 @@ def run(args: argparse.Namespace) -> dict:
         "run_id": run_id,
         "ticks": args.ticks,
         "tick_period_s": args.tick_period,
+        "miss_target": TARGET_MISS.get(args.tick_period),
         "loops": len(scenario.loops),
         "group": args.group,
         "returncode": rep.returncode,
@@ -375,7 +406,36 @@ def _delta(r: dict, kind: str) -> str:
     return f"{(b - a) / 1024:+.1f}" if a is not None and b is not None else "-"
 
 
+def matrix_table(results: list[dict]) -> str:
+    lines = [
+        f"{'rate':>7} {'layout':<16} {'misses':>8} {'% ticks':>8} {'target':>9} "
+        f"{'cuts':>6} {'late p50 us':>12} {'rec lag p99 us':>15} {'RSS +MiB max':>13}"
+    ]
+    for r in results:
+        misses, ticks = r.get("deadline_misses", -1), max(1, r["ticks"])
+        target = r.get("miss_target")
+        verdict = "-"
+        if target is not None and misses >= 0:
+            verdict = "met" if misses <= target * ticks else "NOT met"
+        grow = [
+            (v["end"] - v["start"]) / 1024
+            for v in r.get("rss_kib", {}).values()
+            if v.get("start") and v.get("end")
+        ]
+        layout = "--group" if r["group"] else "process per node"
+        lines.append(
+            f"{1 / r['tick_period_s']:>5.0f}Hz {layout:<16} "
+            f"{misses:>8} {misses / ticks:>8.2%} {verdict:>9} {r.get('deadline_cuts', 0):>6} "
+            f"{r.get('late_reply_lateness', {}).get('p50_us', 0):>12} "
+            f"{r.get('recorder_lag', {}).get('p99_us', 0):>15} "
+            f"{max(grow, default=0):>13.1f}"
+        )
+    return "\n".join(lines)
+
+
 def report(res: dict) -> str:
+    if "matrix" in res:
+        return matrix_table(res["matrix"])
     lines = [
         f"soak: {res['ticks']} ticks at {1 / res['tick_period_s']:.0f} Hz, {res['loops']} "
         f"loops{' (--group)' if res.get('group') else ''}: exit {res['returncode']}, "
@@ -399,7 +459,6 @@ def report(res: dict) -> str:
             "late_reply_lateness",
             "measurement_after_tick",
             "reply_after_tick",
-            "state_after_tick",
             "recorder_lag",
         ):
             p = res[name]
@@ -410,10 +469,16 @@ def report(res: dict) -> str:
                     f"max {p['max_us']:>10.1f} us"
                 )
         lines.append(
-            f"  ticks recorded {res['ticks_recorded']}; states after the tick's end: "
-            f"{res['states_after_tick_end']}; messages recorded {res['messages']}"
+            f"  ticks recorded {res['ticks_recorded']}; solves {res['solves']}, "
+            f"{res['deadline_cuts']} cut at their deadline; messages recorded {res['messages']}"
             f"{' (recording truncated)' if res['recording_truncated'] else ''}"
         )
+        target = res.get("miss_target")
+        if target is not None:
+            lines.append(
+                f"  target: misses <= {target:.1%} of ticks: "
+                + ("met" if res["deadline_misses"] <= target * res["ticks"] else "NOT met")
+            )
 
     def mib(v):
         return f"{v / 1024:.1f}" if v else "-"
@@ -448,7 +513,8 @@ def main(argv: list[str] | None = None) -> int:
     print(report(res))
     if args.json:
         args.json.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
-    return 0 if res["returncode"] == 0 and not res.get("rss_over_bound") else 1
+    runs = res.get("matrix", [res])
+    return 0 if all(r["returncode"] == 0 and not r.get("rss_over_bound") for r in runs) else 1
 
 
 if __name__ == "__main__":

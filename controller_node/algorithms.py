@@ -13,6 +13,13 @@ back to the not yet applied tail of the last accepted plan (``infeasible =
 "tail"``, the default) or to the soft-constrained problem (``"soft"``); when
 no tail is left, the soft problem is solved in either case. The status of
 every decision says which.
+
+Deadlines (real time): ``on_grant(t, x, deadline_ns=...)`` passes a
+``time.perf_counter_ns()`` instant to every solve. A solve cut at it (status
+``DEADLINE_CUT``) is answered with the tail of the last accepted plan, or with
+nothing (grant unused) when none is left; no soft problem is tried (there is no
+time left for it), and a grant whose solve was cut does not start a block: the
+next grant starts it.
 """
 
 from __future__ import annotations
@@ -53,6 +60,7 @@ class Policy:
         self.plan_t0 = 0
         self.plan: np.ndarray | None = None  # last accepted sequence (steps, m)
         self._softs: dict[int, Ocp] = {}
+        self._block_before: tuple[int, int | None, float] | None = None  # (t, t_block, v_ref)
 
     def _ocp(self, H: int, *, contraction: bool, soft: bool = False, name: str) -> Ocp:
         return loop_ocp(
@@ -66,7 +74,9 @@ class Policy:
             V=self.V,
         )
 
-    def on_grant(self, t: int, x: np.ndarray) -> Decision:  # pragma: no cover - abstract
+    def on_grant(
+        self, t: int, x: np.ndarray, *, deadline_ns: int | None = None
+    ) -> Decision:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def _warm(self, t: int, H: int) -> np.ndarray | None:
@@ -93,17 +103,34 @@ class Policy:
             )
         return self._softs[ocp.H]
 
-    def _contractive(self, t: int, x: np.ndarray, ocp: Ocp, warm) -> Decision:
+    def _tail(self, t: int) -> np.ndarray | None:
+        """The not yet applied part of the last accepted plan, None when nothing is left."""
+        k = t - self.plan_t0
+        if self.plan is None or not 0 <= k < self.plan.shape[0]:
+            return None
+        return self.plan[k:]
+
+    def _cut(self, t: int, sol: OcpSolution) -> Decision:
+        """The solve of ``t`` was cut at its deadline: the tail, or nothing; no new block."""
+        if self._block_before is not None and self._block_before[0] == t:
+            _, self.t_block, self.v_ref = self._block_before
+        return Decision(t=t, u=self._tail(t), status=SolveStatus.DEADLINE_CUT, solution=sol)
+
+    def _contractive(self, t: int, x: np.ndarray, ocp: Ocp, warm, deadline_ns=None) -> Decision:
         bound = self.loop.c * self.v_ref
-        sol = ocp.solve(x, bound=bound, t=t, warm=warm)
+        sol = ocp.solve(x, bound=bound, t=t, warm=warm, deadline_ns=deadline_ns)
         if sol.ok:
             return self._accept(t, sol)
+        if sol.status == SolveStatus.DEADLINE_CUT:
+            return self._cut(t, sol)
         tail = self._warm(t, 1) if self.loop.infeasible == "tail" else None
         if tail is not None:
             k = t - self.plan_t0
             u = self.plan[k:]
             return Decision(t=t, u=u, status=SolveStatus.INFEASIBLE_TAIL, solution=sol)
-        ssol = self._soft(ocp).solve(x, bound=bound, t=t, warm=warm)
+        ssol = self._soft(ocp).solve(x, bound=bound, t=t, warm=warm, deadline_ns=deadline_ns)
+        if ssol.status == SolveStatus.DEADLINE_CUT:
+            return self._cut(t, ssol)
         if np.isfinite(ssol.u).all():
             self.plan, self.plan_t0 = ssol.u, t
             status = (
@@ -118,6 +145,7 @@ class Policy:
 
     def _new_block(self, t: int, x: np.ndarray) -> bool:
         if self.t_block is None or t >= self.t_block + self.loop.M:
+            self._block_before = (t, self.t_block, self.v_ref)
             self.t_block = t
             self.v_ref = float(self.V(x))
             return True
@@ -131,10 +159,10 @@ class Algorithm1(Policy):
         super().__init__(loop, solver=solver)
         self.ocp1 = self._ocp(loop.M, contraction=True, name="OCP-1")
 
-    def on_grant(self, t: int, x: np.ndarray) -> Decision:
+    def on_grant(self, t: int, x: np.ndarray, *, deadline_ns: int | None = None) -> Decision:
         if not self._new_block(t, x):
             return Decision(t=t, u=None, status=SolveStatus.UNSPECIFIED, solution=None)
-        return self._contractive(t, x, self.ocp1, None)
+        return self._contractive(t, x, self.ocp1, None, deadline_ns)
 
 
 class Algorithm2(Policy):
@@ -148,11 +176,11 @@ class Algorithm2(Policy):
             for h in range(1, M + 1)
         }
 
-    def on_grant(self, t: int, x: np.ndarray) -> Decision:
+    def on_grant(self, t: int, x: np.ndarray, *, deadline_ns: int | None = None) -> Decision:
         new = self._new_block(t, x)
         h = self.loop.M - (t - self.t_block)
         warm = None if new else self._warm(t, h)
-        return self._contractive(t, x, self.ocps[h], warm)
+        return self._contractive(t, x, self.ocps[h], warm, deadline_ns)
 
 
 class Algorithm3(Policy):
@@ -162,13 +190,15 @@ class Algorithm3(Policy):
         super().__init__(loop, solver=solver)
         self.ocp3 = self._ocp(loop.N, contraction=False, name="OCP-3")
 
-    def on_grant(self, t: int, x: np.ndarray) -> Decision:
-        sol = self.ocp3.solve(x, t=t, warm=self._warm(t, self.loop.N))
+    def on_grant(self, t: int, x: np.ndarray, *, deadline_ns: int | None = None) -> Decision:
+        sol = self.ocp3.solve(x, t=t, warm=self._warm(t, self.loop.N), deadline_ns=deadline_ns)
         if sol.ok:
             return self._accept(t, sol)
-        k = t - self.plan_t0
-        if self.plan is not None and 0 <= k < self.plan.shape[0]:
-            return Decision(t=t, u=self.plan[k:], status=SolveStatus.INFEASIBLE_TAIL, solution=sol)
+        if sol.status == SolveStatus.DEADLINE_CUT:
+            return self._cut(t, sol)
+        tail = self._tail(t)
+        if tail is not None:
+            return Decision(t=t, u=tail, status=SolveStatus.INFEASIBLE_TAIL, solution=sol)
         return Decision(
             t=t, u=np.zeros((1, self.loop.m)), status=SolveStatus.SOLVER_FAILED, solution=sol
         )

@@ -1,6 +1,14 @@
-"""The controller side of one loop, without a bus: measurement in, reply out (§4, §5)."""
+"""The controller side of one loop, without a bus: measurement in, reply out (§4, §5).
+
+In real time a measurement carries ``solve_deadline_ns`` (the end of its tick, wall
+clock): the solve is cut there (``controller_node.algorithms``, "Deadlines"). A reply
+whose solve was cut and that has no tail to send is an ``UNUSED_GRANT`` carrying the
+``DEADLINE_CUT`` statistics, so that every cut is counted.
+"""
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
@@ -21,7 +29,10 @@ class ControllerLoop:
         self.policy = make_policy(loop, solver=solver)
 
     def on_measurement(self, meas: Measurement, stamp_ns: int) -> ControllerReply:
-        d = self.policy.on_grant(meas.t, np.asarray(meas.x, dtype=float))
+        deadline = None
+        if meas.solve_deadline_ns:  # the wall-clock deadline on this process's perf counter
+            deadline = time.perf_counter_ns() + (meas.solve_deadline_ns - time.time_ns())
+        d = self.policy.on_grant(meas.t, np.asarray(meas.x, dtype=float), deadline_ns=deadline)
         return reply_of(self.loop, d, stamp_ns)
 
 
@@ -45,7 +56,7 @@ def reply_of(loop: LoopSpec, d: Decision, stamp_ns: int) -> ControllerReply:
             stamp_ns=stamp_ns,
             kind=ReplyKind.UNUSED_GRANT,
             sequence=None,
-            stats=None,
+            stats=stats,  # None, except for a solve cut at its deadline with no tail
         )
     seq = ControlSequence(
         loop=loop.index,

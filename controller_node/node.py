@@ -8,7 +8,9 @@ inbox only the newest is answered, each older one becomes a
 anyway, and answering every one let a controller fall seconds behind, its
 plant running on fallbacks, states diverging and solves getting slower). In
 lockstep a loop's next measurement comes only after its reply, so nothing is
-ever skipped there. Logic: controller_node.core.
+ever skipped there. In real time no solve runs past the end of its measurement's tick
+(``solve_deadline_ns``): it is cut and answered with the tail of the plan, or nothing,
+counted as ``DEADLINE_CUT``. Logic: controller_node.core.
 """
 
 from __future__ import annotations

@@ -45,6 +45,13 @@ solve), ``"qcqp-phase1"`` (infeasible, decided by its phase-1; ``u`` minimises
 ``V(x_H)``), ``"sqp"``, ``"sqp-phase1"`` (infeasible, decided by the phase-1 SQP),
 ``"sqp+ipopt"`` (IPOPT after a failed SQP), ``"ipopt"``, ``"none"`` (a diverged state).
 
+Deadlines (real time). ``solve(..., deadline_ns=...)`` (a ``time.perf_counter_ns()``
+instant) never runs a solver past it: a solve that starts late is not started, and the
+general path's solvers (SQP, its phase-1, IPOPT) carry an iteration callback that stops
+them at the first iteration past the deadline. Either way the status is
+``DEADLINE_CUT`` and ``u`` is NaN: the policy answers with its fallback. The condensed path
+is not interrupted once started (it finishes in tens of microseconds, bench/README.md).
+
 This module is long because one class, :class:`Ocp`, keeps both paths behind one
 ``solve``: the dispatch to the condensed path (whose mathematics is in
 ``controller_node/qcqp.py``) and the general NLP with its phase-1 problem, the IPOPT
@@ -186,6 +193,7 @@ class Ocp:
         self._g, self._V = g, V
         self._bounds = (u_min, u_max, x_min, x_max)
         self._cq = None
+        self._callbacks: list[ca.Callback] = []
         if solver == "sqp" and method == "auto" and not self.state_bounds:
             self._cq = _condensed(g, V, n, m, H, u_min, u_max)
         if self._cq is not None:
@@ -199,15 +207,20 @@ class Ocp:
                 if self.path == "nlp" and self.contraction and not self.soft:
                     self._phase1  # noqa: B018
 
-    def solve(self, xi, *, bound: float = math.inf, t: int = 0, warm=None) -> OcpSolution:
+    def solve(
+        self, xi, *, bound: float = math.inf, t: int = 0, warm=None, deadline_ns: int | None = None
+    ) -> OcpSolution:
         """Solve from state ``xi`` with contraction bound ``bound`` at tick ``t``.
 
         ``warm``: an initial guess for ``u`` (H, m) or None for a cold start (u = 0; the
         condensed path starts from the minimiser without the box, and without a box it
-        needs no start).
+        needs no start). ``deadline_ns``: a ``time.perf_counter_ns()`` instant the solve
+        must not run past (module docstring, "Deadlines"); None: no limit.
         """
         xi = np.asarray(xi, float).reshape(-1)
         t_start = time.perf_counter_ns()
+        if deadline_ns is not None and t_start >= deadline_ns:
+            return self._cut(0, t_start)
         # x'x in Python floats: overflow gives inf without numpy's warning machinery (a
         # third of the cost), and the check runs on every solve
         if not math.isfinite(sum(v * v for v in xi.tolist())):
@@ -218,7 +231,11 @@ class Ocp:
             sol = self._solve_condensed(xi, bound, warm, t_start)
             if sol is not None:
                 return sol
-        return self._solve_nlp(np.concatenate([xi, [bound, float(t)]]), bound, warm, t_start)
+        self._deadline.arm(deadline_ns)
+        try:
+            return self._solve_nlp(np.concatenate([xi, [bound, float(t)]]), bound, warm, t_start)
+        finally:
+            self._deadline.arm(None)
 
     # ------------------------------------------------------------------ condensed path
 
@@ -345,20 +362,56 @@ class Ocp:
     @functools.cached_property
     def _sqp(self) -> NumericFunction:
         nlp = self._nlp
-        return NumericFunction(ca.nlpsol(f"{nlp['tag']}_sqp", "sqpmethod", nlp["main"], _SQP_OPTS))
+        return NumericFunction(
+            ca.nlpsol(f"{nlp['tag']}_sqp", "sqpmethod", nlp["main"], self._opts(_SQP_OPTS, "main"))
+        )
 
     @functools.cached_property
     def _ipopt(self) -> NumericFunction:
         """Built on first use: the reference solver, and the fallback SQP rarely needs
         (~3 ms to build and 3.4 MiB of RSS for the plugin)."""
         nlp = self._nlp
-        return NumericFunction(ca.nlpsol(f"{nlp['tag']}_ipopt", "ipopt", nlp["main"], _IPOPT_OPTS))
+        return NumericFunction(
+            ca.nlpsol(f"{nlp['tag']}_ipopt", "ipopt", nlp["main"], self._opts(_IPOPT_OPTS, "main"))
+        )
 
     @functools.cached_property
     def _phase1(self) -> NumericFunction:
         nlp = self._nlp
         return NumericFunction(
-            ca.nlpsol(f"{nlp['tag']}_phase1", "sqpmethod", nlp["phase1"], _SQP_OPTS)
+            ca.nlpsol(
+                f"{nlp['tag']}_phase1", "sqpmethod", nlp["phase1"], self._opts(_SQP_OPTS, "phase1")
+            )
+        )
+
+    @functools.cached_property
+    def _deadline(self) -> _Deadline:
+        return _Deadline()
+
+    def _opts(self, opts: dict, which: str) -> dict:
+        """``opts`` with the iteration callback that enforces the deadline of a solve."""
+        nlp = self._nlp[which]
+        cb = _StopAtDeadline(
+            f"{self._nlp['tag']}_{which}_deadline",
+            nx=int(nlp["x"].numel()),
+            ng=int(nlp["g"].numel()),
+            deadline=self._deadline,
+        )
+        self._callbacks.append(cb)  # CasADi keeps no reference: it must outlive the solver
+        return {**opts, "iteration_callback": cb}
+
+    def _cut(self, iterations: int, t_start: int) -> OcpSolution:
+        """The solve stopped at (or did not start before) its deadline: no plan."""
+        return OcpSolution(
+            u=np.full((self.H, self.m), np.nan),
+            cost=math.nan,
+            status=SolveStatus.DEADLINE_CUT,
+            iterations=iterations,
+            solve_time_ns=time.perf_counter_ns() - t_start,
+            slack=math.nan,
+            problem=self.problem,
+            solver="cut",
+            trajectory=lambda u: np.full((self.H + 1, self.n), np.nan),
         )
 
     def _solve_nlp(self, p: np.ndarray, bound: float, warm, t_start: int) -> OcpSolution:
@@ -376,6 +429,8 @@ class Ocp:
             r = self._sqp(w, p, self._lbw, self._ubw, self._lbg, self._ubg)
             st = _stats(self._sqp)
             iters += int(st.get("iter_count", 0))
+            if self._deadline.fired:
+                return self._cut(iters, t_start)
             ev = self._evaluate(r, p, bound)
             # SQP may stall *at* the optimum short of tol_du ("search direction too small"):
             # such a point is accepted only if it passes the primal feasibility check.
@@ -387,6 +442,8 @@ class Ocp:
             r = self._ipopt(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
             st = _stats(self._ipopt)
             iters += int(st.get("iter_count", 0))
+            if self._deadline.fired:
+                return self._cut(iters, t_start)
             ev = self._evaluate(r, p, bound)
             # IPOPT too may stop at the optimum short of its tolerance: same rule as for SQP
             success = bool(st["success"]) or (st["return_status"] in _IPOPT_STALLED and ev.feasible)
@@ -424,6 +481,8 @@ class Ocp:
         r = self._phase1(w0[:nu], p, self._lbw[:nu], self._ubw[:nu], *self._state_g())
         st = _stats(self._phase1)
         iters = int(st.get("iter_count", 0))
+        if self._deadline.fired:
+            return self._cut(iters, t_start)
         w1 = np.asarray(r["x"], float).reshape(-1)
         u1 = np.clip(w1, self._lbw[:nu], self._ubw[:nu])
         x1, v_min, cost = self._traj(u1, p).values()
@@ -522,6 +581,59 @@ class Ocp:
             k = min(uw.size, self.m * self.H)
             w0[:k] = uw[:k]
         return np.clip(w0, self._lbw, self._ubw)
+
+
+class _Deadline:
+    """The deadline of the solve under way, shared by the iteration callbacks of one OCP."""
+
+    __slots__ = ("clock", "deadline_ns", "fired")
+
+    def __init__(self) -> None:
+        self.deadline_ns: int | None = None
+        self.fired = False
+        self.clock = time.perf_counter_ns  # the callbacks' clock (a test may drive its own)
+
+    def arm(self, deadline_ns: int | None) -> None:
+        self.deadline_ns, self.fired = deadline_ns, False
+
+    def passed(self) -> bool:
+        if self.deadline_ns is not None and self.clock() >= self.deadline_ns:
+            self.fired = True
+        return self.fired
+
+
+class _StopAtDeadline(ca.Callback):
+    """An ``iteration_callback`` that asks the solver to stop once the deadline passed."""
+
+    def __init__(self, name: str, *, nx: int, ng: int, deadline: _Deadline) -> None:
+        ca.Callback.__init__(self)
+        self._nx, self._ng, self._deadline = nx, ng, deadline
+        self.construct(name, {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "ret"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self._nx)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self._ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg):  # noqa: ARG002 - the iterate itself does not matter here
+        return [1 if self._deadline.passed() else 0]
 
 
 def _stats(solver: NumericFunction) -> dict:

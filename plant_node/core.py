@@ -51,9 +51,14 @@ class PlantLoop:
     def x(self) -> np.ndarray:
         return self.sim.x
 
-    def measurement(self, t: int, stamp_ns: int) -> Measurement:
+    def measurement(self, t: int, stamp_ns: int, deadline_ns: int = 0) -> Measurement:
+        """``x(t)``; ``deadline_ns``: the Advance's ``solve_deadline_ns`` (0 = none)."""
         return Measurement(
-            loop=self.loop.index, t=t, stamp_ns=stamp_ns, x=tuple(float(v) for v in self.sim.x)
+            loop=self.loop.index,
+            t=t,
+            stamp_ns=stamp_ns,
+            x=tuple(float(v) for v in self.sim.x),
+            solve_deadline_ns=deadline_ns,
         )
 
     def apply(

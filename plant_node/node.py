@@ -62,7 +62,10 @@ class PlantNode:
                 self.node.log(self.k_state[adv.loop], state)
                 self.node.log_all((self.k_event, ev) for ev in events)
             if adv.granted:
-                self.node.publish(self.k_meas[adv.loop], plant.measurement(adv.t, time.time_ns()))
+                self.node.publish(
+                    self.k_meas[adv.loop],
+                    plant.measurement(adv.t, time.time_ns(), adv.solve_deadline_ns),
+                )
             adv = self.held[adv.loop].pop(plant.pos, None)
 
     def applied(self) -> int:

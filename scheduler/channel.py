@@ -161,8 +161,11 @@ class ChannelCore:
                 out.append(Delivery(t=due, sequence=seq))
         return out
 
-    def advance(self, loop: int, t_apply: int, t: int, granted: bool, stamp_ns: int) -> Advance:
-        """The Advance of ``loop``: apply ``t_apply .. t-1`` with what is due, then ``t``."""
+    def advance(
+        self, loop: int, t_apply: int, t: int, granted: bool, stamp_ns: int, deadline_ns: int = 0
+    ) -> Advance:
+        """The Advance of ``loop``: apply ``t_apply .. t-1`` with what is due, then ``t``;
+        ``deadline_ns``: when a granted tick's solve must be done (wall clock; 0 = none)."""
         return Advance(
             loop=loop,
             t_apply=t_apply,
@@ -170,6 +173,7 @@ class ChannelCore:
             granted=granted,
             deliveries=tuple(self.take(loop, t_apply, t)),
             stamp_ns=stamp_ns,
+            solve_deadline_ns=deadline_ns if granted else 0,
         )
 
     def pending(self) -> int:

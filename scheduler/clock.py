@@ -17,7 +17,7 @@ class Clock:
     """Pacing of ticks: lockstep (period 0) or real time with a period in ns."""
 
     period_ns: int = 0
-    deadline_fraction: float = 0.5
+    deadline_fraction: float = 1.0
     t0_ns: int = 0
 
     @property
@@ -42,5 +42,7 @@ class Clock:
     def reply_deadline_ns(self, t: int) -> int:
         return self.tick_start_ns(t) + int(self.period_ns * self.deadline_fraction)
 
-    def state_deadline_ns(self, t: int) -> int:
-        return self.tick_start_ns(t + 1)
+    def first_deadline_after(self, t_ns: int) -> int:
+        """The first tick whose reply deadline is at or after ``t_ns`` (monotonic)."""
+        off = self.t0_ns + int(self.period_ns * self.deadline_fraction)
+        return max(0, -((off - t_ns) // self.period_ns))

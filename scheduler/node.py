@@ -16,10 +16,15 @@ Clock modes (one ``Clock`` object):
   stay bounded). A missing reply is an error after ``--reply-timeout`` seconds.
 * realtime: tick ``t`` starts at ``t * tick_period``; at its start every loop that is
   granted, or that has a delivery due, gets its Advance; replies must arrive within
-  ``deadline_fraction`` of the period. A late reply is a deadline miss (counted, logged as a
-  channel event with its lateness) and is delivered one tick later; the plant keeps
-  applying its buffer meanwhile. A reply that has not come ``GIVE_UP_S`` (1 s) after its tick
-  never arrived: one miss, logged then; should it come after all, it is dropped.
+  ``deadline_fraction`` of the period (``[run] deadline_fraction``, default 1: by the end
+  of the tick, spec §5 "reaches the plant in the same tick"). A late reply is a deadline
+  miss (counted, logged as a channel event with its lateness) and is delivered at the first
+  tick whose deadline it met (a reply in tick ``t + 1`` is applied from ``t + 1``: the
+  plant applies a tick only at its next Advance); the plant keeps applying its buffer
+  meanwhile. A reply that has not come ``GIVE_UP_S`` (1 s) after its tick
+  never arrived: one miss, logged then; should it come after all, it is dropped. A granted
+  Advance carries the end of its tick as ``solve_deadline_ns``: no solve runs past it
+  (controller_node.algorithms, "Deadlines").
 
 Liveliness: before tick 0 every loop's plant and controller and the recorder must be alive;
 a token that vanishes mid-run ends the run (``RunStop`` "failed") naming the node.
@@ -92,7 +97,8 @@ class SchedulerRun:
         self.t = -1  # real time: the current tick; lockstep: the slowest loop's position
         self.misses = 0
         self.next_beat = 0.0
-        self.late: list[ControllerReply] = []  # replies after their deadline, sent next tick
+        # replies after their deadline, with the first tick whose deadline they met
+        self.late: list[tuple[ControllerReply, int]] = []
         self.overdue: set[tuple[int, int]] = set()  # (loop, t) whose reply missed its deadline
         self.overdue_order: deque[tuple[int, int]] = deque()  # the same, oldest grant first
         # real time: a reply not in GIVE_UP_S after its tick never arrived; one that comes
@@ -120,7 +126,11 @@ class SchedulerRun:
 
     def _send_advance(self, i: int, t: int, granted: bool) -> None:
         self._log_ticks(t + 1)
-        adv = self.channel.advance(i, self.pos[i], t, granted, time.time_ns())
+        now = time.time_ns()
+        deadline = 0
+        if self.clock.realtime and t < self.ticks:  # the end of tick t, on the wall clock
+            deadline = now + self.clock.tick_start_ns(t + 1) - time.monotonic_ns()
+        adv = self.channel.advance(i, self.pos[i], t, granted, now, deadline)
         self.node.publish(self.k_advance[i], adv)
         self.pos[i] = t
         if granted:
@@ -212,7 +222,8 @@ class SchedulerRun:
             return
         self.overdue.discard((msg.loop, msg.t))
         self.misses += 1
-        lateness = self.node.arrived_ns - self.clock.reply_deadline_ns(msg.t)
+        arrived = self.node.arrived_ns
+        lateness = arrived - self.clock.reply_deadline_ns(msg.t)
         self._event(
             self.t,
             msg.loop,
@@ -220,7 +231,7 @@ class SchedulerRun:
             f"reply of loop {msg.loop} to the grant at t={msg.t} arrived late",
             lateness_ns=max(0, lateness),
         )
-        self.late.append(msg)
+        self.late.append((msg, self.clock.first_deadline_after(arrived)))
 
     def _collect_replies(self, t: int, waiting: set[int]) -> None:
         """Real time: the replies to the grants of ``t`` until their deadline; every reply
@@ -283,9 +294,10 @@ class SchedulerRun:
             raise Stop()
         self.give_up(t - self.give_up_ticks)
         late, self.late = self.late, []
-        for r in late:
+        for r, k in late:  # due where it arrived in time for, but not before what is applied
+            at = min(t, max(k, self.pos[r.loop]))
             self.node.log_all(
-                (self.k_event, ev) for ev in self.channel.submit(r, t, time.time_ns())
+                (self.k_event, ev) for ev in self.channel.submit(r, at, time.time_ns())
             )
         self._log_ticks(t + 1)
         waiting = set()
@@ -412,8 +424,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--deadline-fraction",
         type=float,
-        default=0.5,
-        help="real time: replies are due this fraction of a period after the tick",
+        help="real time: replies are due this fraction of a period after the tick "
+        "(default: [run] deadline_fraction, 1.0)",
     )
     p.add_argument(
         "--reply-timeout",
@@ -436,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
         period = args.tick_period or scenario.run.tick_period_s
         clock = Clock(
             period_ns=int(period * 1e9) if mode == "realtime" else 0,
-            deadline_fraction=args.deadline_fraction,
+            deadline_fraction=args.deadline_fraction or scenario.run.deadline_fraction,
         )
         return serve(
             scenario=scenario,

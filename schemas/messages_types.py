@@ -29,6 +29,7 @@ class SolveStatus(enum.IntEnum):
     INFEASIBLE_TAIL = 2  # infeasible: fell back to the tail of the last accepted plan
     INFEASIBLE_SOFT = 3  # infeasible: solved with the soft contraction constraint
     SOLVER_FAILED = 4
+    DEADLINE_CUT = 5  # real time: the solve would have run past the reply's deadline and was cut; the tail of the last accepted plan is sent, or nothing (an UNUSED_GRANT reply) when none is left
 
 
 _SolveStatus_BY_NUMBER: dict[int, SolveStatus] = {v.value: v for v in SolveStatus}
@@ -147,6 +148,8 @@ class Measurement(_rules.MeasurementRules):
     t: int = 0
     stamp_ns: int = 0
     x: tuple[float, ...] = ()
+    # real time: the end of tick t (wall clock, ns since the epoch, like every stamp_ns), copied from the Advance: a solve for this measurement must not run past it; 0 = no limit (lockstep)
+    solve_deadline_ns: int = 0
 
     def __post_init__(self) -> None:
         if type(self.x) is not tuple:
@@ -396,6 +399,8 @@ class Advance(_rules.AdvanceRules):
     # ordered by t; every t in [t_apply, t)
     deliveries: tuple[Delivery, ...] = ()
     stamp_ns: int = 0
+    # real time, granted: the end of tick t (wall clock, ns since the epoch), by which the controller's solve must be done; the plant copies it into its Measurement. 0 = no limit (lockstep)
+    solve_deadline_ns: int = 0
 
     def __post_init__(self) -> None:
         if type(self.deliveries) is not tuple:
@@ -516,6 +521,7 @@ def _to_Measurement(m: Measurement) -> Any:
         t=m.t,
         stamp_ns=m.stamp_ns,
         x=m.x,
+        solve_deadline_ns=m.solve_deadline_ns,
     )
 
 
@@ -525,6 +531,7 @@ def _from_Measurement(p: Any) -> Measurement:
         t=p.t,
         stamp_ns=p.stamp_ns,
         x=tuple(p.x),
+        solve_deadline_ns=p.solve_deadline_ns,
     )
 
 
@@ -828,6 +835,7 @@ def _to_Advance(m: Advance) -> Any:
         granted=m.granted,
         deliveries=[_to_Delivery(e) for e in m.deliveries],
         stamp_ns=m.stamp_ns,
+        solve_deadline_ns=m.solve_deadline_ns,
     )
 
 
@@ -839,6 +847,7 @@ def _from_Advance(p: Any) -> Advance:
         granted=p.granted,
         deliveries=tuple(_from_Delivery(e) for e in p.deliveries),
         stamp_ns=p.stamp_ns,
+        solve_deadline_ns=p.solve_deadline_ns,
     )
 
 

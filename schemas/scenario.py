@@ -7,7 +7,9 @@ problem before it reports (``ConfigError.problems``), each naming file and key.
 
 File layout (all keys except ``[[loops]]`` optional)::
 
-    [run]        ticks, seed, mode = "lockstep"|"realtime", tick_period_s
+    [run]        ticks, seed, mode = "lockstep"|"realtime", tick_period_s,
+                 deadline_fraction (real time: a reply is due this fraction of a period
+                 after its tick; default 1.0, the end of the tick, spec §5)
     [channel]    schedule = "round-robin"|"all"|"table", period, capacity,
                  slots = [["loop-a"], [], ["loop-b", "loop-c"]],
                  drop_probability, delay_probability, delay_ticks
@@ -141,6 +143,7 @@ class RunSpec:
     seed: int = 0
     mode: str = "lockstep"
     tick_period_s: float = 0.01
+    deadline_fraction: float = 1.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -245,7 +248,7 @@ def round_robin_slots(n_loops: int, *, capacity: int = 1, period: int | None = N
 
 
 _TOP_KEYS = {"run", "channel", "models", "loops"}
-_RUN_KEYS = {"ticks", "seed", "mode", "tick_period_s"}
+_RUN_KEYS = {"ticks", "seed", "mode", "tick_period_s", "deadline_fraction"}
 _CHANNEL_KEYS = {
     "schedule",
     "period",
@@ -441,9 +444,15 @@ class _Validator:
         if period is not None and not (0 < period <= 60):
             self.bad("run.tick_period_s", f"expected seconds in (0, 60], got {period}")
             period = None
-        if None in (ticks, seed, mode, period):
+        frac = self.number(t.get("deadline_fraction", d.deadline_fraction), "run.deadline_fraction")
+        if frac is not None and not (0 < frac <= 1):
+            self.bad("run.deadline_fraction", f"expected a fraction in (0, 1], got {frac}")
+            frac = None
+        if None in (ticks, seed, mode, period, frac):
             return None
-        return RunSpec(ticks=ticks, seed=seed, mode=mode, tick_period_s=period)
+        return RunSpec(
+            ticks=ticks, seed=seed, mode=mode, tick_period_s=period, deadline_fraction=frac
+        )
 
     def models(self, raw: Any) -> dict[str, ModelSpec]:
         models = _builtin_models()

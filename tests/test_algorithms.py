@@ -31,6 +31,8 @@ from schemas.messages import (
     InputSource,
     ReplyKind,
     SolveStatus,
+    decode,
+    encode,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -524,3 +526,75 @@ def test_a_loop_whose_state_overflows_is_reported_once_where_it_diverged(tmp_pat
     assert rep["loops"]["wild"]["diverged_at"] == first_bad
     assert rep["loops"]["calm"]["diverged_at"] is None
     assert rep["channel"]["events"]["DIVERGED"] == 1
+
+
+# ----------------------------------------------------------------------------- deadlines
+
+CUT_LOOP = """
+[[loops]]
+name = "a"
+model = "reference"
+x0 = [-1.0, 1.0, 1.0]
+P = [[1.0, 0.0, 0.25], [0.0, 1.0, 0.25], [0.25, 0.25, 1.0]]
+c = 0.9
+algorithm = {alg}
+M = 3
+N = 6
+"""
+PAST = -(10**18)  # a perf_counter_ns instant long gone
+
+
+def cut_policy(alg: int):
+    from controller_node.algorithms import make_policy
+
+    return make_policy(sc.loads(CUT_LOOP.format(alg=alg)).loops[0])
+
+
+@pytest.mark.parametrize("alg", [2, 3])
+def test_a_solve_cut_at_its_deadline_sends_the_tail_of_the_plan(alg):
+    policy = cut_policy(alg)
+    x0 = np.array([-1.0, 1.0, 1.0])
+    first = policy.on_grant(0, x0)
+    assert first.status == SolveStatus.OPTIMAL
+    d = policy.on_grant(1, x0, deadline_ns=PAST)
+    assert d.status == SolveStatus.DEADLINE_CUT and d.solution.status == SolveStatus.DEADLINE_CUT
+    np.testing.assert_array_equal(d.u, first.u[1:])  # the not yet applied part, unchanged
+    if alg == 2:
+        assert policy.t_block == 0  # still the block of t = 0: h = 1 at t = 2
+        assert policy.on_grant(2, x0).solution.problem == "OCP-2_1"
+
+
+@pytest.mark.parametrize("alg", [1, 2, 3])
+def test_a_cut_without_a_plan_sends_nothing_and_starts_no_block(alg):
+    from controller_node.core import reply_of
+
+    policy = cut_policy(alg)
+    x0 = np.array([-1.0, 1.0, 1.0])
+    d = policy.on_grant(0, x0, deadline_ns=PAST)
+    assert d.unused and d.status == SolveStatus.DEADLINE_CUT
+    assert policy.t_block is None and policy.plan is None
+    reply = reply_of(policy.loop, d, 123)  # an unused grant that says why: counted as a cut
+    assert reply.kind == ReplyKind.UNUSED_GRANT and reply.sequence is None
+    assert reply.stats.status == SolveStatus.DEADLINE_CUT
+    assert encode(decode(ControllerReply, encode(reply))) == encode(reply)  # valid on the bus
+    nxt = policy.on_grant(1, x0)  # the next grant starts the first block
+    assert nxt.status == SolveStatus.OPTIMAL and not nxt.unused
+    if alg != 3:
+        assert policy.t_block == 1 and nxt.solution.problem == "OCP-1"
+
+
+def test_a_measurement_past_its_solve_deadline_is_cut_by_the_controller():
+    import time
+
+    from controller_node.core import ControllerLoop
+    from schemas.messages import Measurement
+
+    ctrl = ControllerLoop(sc.loads(CUT_LOOP.format(alg=1)).loops[0])
+    late = Measurement(loop=0, t=0, stamp_ns=1, x=(-1.0, 1.0, 1.0), solve_deadline_ns=1)
+    r = ctrl.on_measurement(late, time.time_ns())
+    assert r.kind == ReplyKind.UNUSED_GRANT and r.stats.status == SolveStatus.DEADLINE_CUT
+    in_time = Measurement(
+        loop=0, t=1, stamp_ns=1, x=(-1.0, 1.0, 1.0), solve_deadline_ns=time.time_ns() + 60 * 10**9
+    )
+    r = ctrl.on_measurement(in_time, time.time_ns())
+    assert r.kind == ReplyKind.SEQUENCE and r.stats.status == SolveStatus.OPTIMAL

@@ -20,6 +20,7 @@ import pytest
 from busutil import ROOT, by_loop, export_csv, messages, simulate_csv
 
 from bus.net import NetConfig, free_port, open_session
+from ncs.analysis.report import inspect_recording
 from ncs.launch.launcher import launch
 from ncs.recording.reader import open_recording
 from schemas import keys
@@ -32,6 +33,7 @@ from schemas.messages import (
     PlantState,
     ReplyKind,
     RunStop,
+    SolveStatus,
 )
 
 pytestmark = pytest.mark.integration
@@ -85,9 +87,11 @@ def test_lockstep_export_equals_simulate(tmp_path, name, group):
 
 def test_loops_run_ahead_of_each_other_within_the_lead_bound(tmp_path):
     """Lockstep keeps a barrier per loop: a loop whose controller answers at once runs ahead
-    of one whose solves take milliseconds (Algorithm 3, N = 60), never by more than
-    --max-lead ticks, and both are what they are in-process. The lead is read from the
-    recorded Advances: at each Advance the scheduler sent, the ticks each loop had begun."""
+    of one whose solves take milliseconds (Algorithm 3, N = 20, with a state box: the
+    general SQP path, ~3 ms a solve here; without the box the exact condensed path takes
+    ~0.05 ms and neither loop is slow), never by more than --max-lead ticks, and both are
+    what they are in-process. The lead is read from the recorded Advances: at each Advance
+    the scheduler sent, the ticks each loop had begun."""
     chain = "[[0.9, 1.0, 0.0], [0.0, 0.9, 1.0], [0.0, 0.0, 0.9]]"
     head = (
         '[run]\nticks = 200\n[channel]\nschedule = "all"\n'
@@ -96,9 +100,11 @@ def test_loops_run_ahead_of_each_other_within_the_lead_bound(tmp_path):
     path = scenario_file(
         tmp_path,
         head,
-        [{"name": "slow", "alg": 3, "M": 3, "N": 60}, {"name": "quick", "alg": 1, "M": 10}],
+        [{"name": "slow", "alg": 3, "M": 3, "N": 20}, {"name": "quick", "alg": 1, "M": 10}],
     )
-    path.write_text(path.read_text().replace('model = "reference"', 'model = "chain"'))
+    box = "x_min = [-100.0, -100.0, -100.0]\nx_max = [100.0, 100.0, 100.0]\n"
+    text = path.read_text().replace('model = "reference"', 'model = "chain"')
+    path.write_text(text.replace("N = 20\n", "N = 20\n" + box, 1))
     lead_bound = 12
     rep = run(path, tmp_path / "lead.mcap", max_lead=lead_bound)
     pos = {0: 0, 1: 0}
@@ -133,6 +139,8 @@ def test_round_robin_grants_and_one_sequence_per_block(tmp_path):
             if s.source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD)
         ]
         assert under == list(range(i))  # only before the first grant
+    meas = [m for _, m in messages(rep.out, "/measurement")]
+    assert len(meas) == 30 and all(m.solve_deadline_ns == 0 for m in meas)  # lockstep: none
 
 
 def test_idle_slots_and_capacity(tmp_path):
@@ -429,6 +437,16 @@ def test_realtime_mode_runs_and_counts_deadlines(tmp_path):
     gaps = np.diff([t.stamp_ns for t in ticks]) / 1e6
     assert np.median(gaps) == pytest.approx(10.0, abs=3.0)  # paced by the clock
     assert (ticks[-1].stamp_ns - ticks[0].stamp_ns) / 1e6 >= 99 * 10.0 - 1.0  # never early
+    # every measurement carries the end of its tick as its solve deadline: tick t's start
+    # (the Tick record is stamped at or after it) plus one period, on one wall clock
+    start = {t.t: t.stamp_ns for t in ticks}
+    meas = [m for _, m in messages(rep.out, "/measurement")]
+    assert len(meas) == 100  # round-robin: one loop measures per tick
+    period_ns = 10_000_000
+    for m in meas:
+        assert 0 < m.solve_deadline_ns - start[m.t] <= period_ns + 1_000_000, m
+    d = np.array([m.solve_deadline_ns - m.t * period_ns for m in meas])
+    assert np.ptp(d) < 1_000_000  # t * period apart: one clock, not one per tick
 
 
 def test_live_rerun_stream_from_the_recorder(tmp_path):
@@ -471,10 +489,13 @@ def test_a_killed_launcher_leaves_no_orphans_and_a_final_recording(tmp_path):
 
 
 def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path):
-    """At 10 kHz a controller whose solves take milliseconds (Algorithm 3, N = 60: ~10 ms
-    here) cannot keep up: it answers the newest measurement waiting and logs the older ones
-    as SKIPPED_MEASUREMENT, never both for one tick, and nothing is lost. The run lasts
-    0.8 s, many solves, so that the controller meets a backlog before the RunStop."""
+    """At 10 kHz a controller cannot keep up (taking a message off the bus costs more than
+    the 0.1 ms period): it answers the newest measurement waiting and logs the older ones
+    as SKIPPED_MEASUREMENT, never both for one tick, and nothing is lost. A measurement
+    read after the end of its tick is not solved at all: its solve is cut at once
+    (DEADLINE_CUT), and with no accepted plan there is no tail, so the reply is an unused
+    grant carrying the cut's statistics; ``ncs inspect`` counts every cut. The run lasts
+    0.8 s so that the controller meets a backlog before the RunStop."""
     # the plant of scenarios/soak.toml: open-loop stable, so the missed ticks' fallbacks
     # never make it diverge (from a non-finite state the controller answers at once and
     # would keep up after all)
@@ -497,6 +518,17 @@ def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path)
     assert not skipped & set(replied)
     assert skipped | set(replied) <= measured
     assert replied == sorted(replied) and len(set(replied)) == len(replied)
+    replies = [m for _, m in messages(rep.out, "/loop/fast/reply")]
+    cut = [r for r in replies if r.stats and r.stats.status == SolveStatus.DEADLINE_CUT]
+    assert cut, "no solve was cut at 10 kHz?"
+    for r in cut:  # the tail of an accepted plan, or nothing when none was accepted yet
+        assert r.kind == ReplyKind.UNUSED_GRANT or r.sequence.status == SolveStatus.DEADLINE_CUT
+    measured_at = {m.t: m for _, m in messages(rep.out, "/loop/fast/measurement")}
+    for r in replies:  # the measurement's deadline, the end of its tick, had passed when cut
+        if r in cut:
+            assert r.stamp_ns >= measured_at[r.t].solve_deadline_ns - 1_000_000
+    report = inspect_recording(rep.out)
+    assert report["loops"]["fast"]["deadline_cuts"] == len(cut)
 
 
 def test_a_reply_that_does_not_come_within_a_second_is_a_miss_then_and_only_once(tmp_path):

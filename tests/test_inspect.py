@@ -154,7 +154,11 @@ def expected(path: Path, window: tuple[int | None, int | None] | None = None) ->
                 s.source in (InputSource.FALLBACK_ZERO, InputSource.FALLBACK_HOLD) for s in sts
             ),
             "solves": len(solved),
-            "infeasible_solves": sum(r.stats.status is not SolveStatus.OPTIMAL for r in solved),
+            "infeasible_solves": sum(
+                r.stats.status not in (SolveStatus.OPTIMAL, SolveStatus.DEADLINE_CUT)
+                for r in solved
+            ),
+            "deadline_cuts": sum(r.stats.status is SolveStatus.DEADLINE_CUT for r in solved),
             "solver_time_ms": quantiles([r.stats.solve_time_ns / 1e6 for r in solved]),
             "max_abs_x": [max(abs(s.x[j]) for s in in_win) for j in range(len(sts[0].x))]
             if in_win

@@ -449,7 +449,8 @@ def test_realtime_with_delay_and_loss_records_deadline_misses(lab: Lab, tmp_path
             grants[i].add(tk.t)
     assert len(grants[loop]) == 20  # round robin over 3 loops, 60 ticks
     # the link really delays: the replies of the impaired loop reach the scheduler (through
-    # the router, on other links) late, by at least the link's 30 ms less the 10 ms deadline
+    # the router, on other links) late, by at least the link's 30 ms less the 20 ms deadline
+    # (the end of the tick)
     # (a recording's log times are when a node sent a message: the delay shows where it
     # arrives, in the scheduler's deadline misses and their lateness)
     names = [lp.name for lp in sc.load(SCENARIO).loops]
@@ -458,8 +459,8 @@ def test_realtime_with_delay_and_loss_records_deadline_misses(lab: Lab, tmp_path
         for e in events
         if e.kind == ChannelEventKind.DEADLINE_MISS and e.loop == loop and e.lateness_ns > 0
     ]
-    assert len(late_ms) >= 15 and min(late_ms) >= 15.0, late_ms
-    # and the scheduler records it: grants whose reply missed its deadline (10 ms after the
+    assert len(late_ms) >= 15 and min(late_ms) >= 5.0, late_ms
+    # and the scheduler records it: grants whose reply missed its deadline (20 ms after the
     # tick), by loop. The reply of the impaired loop needs >= 30 ms: ideally every grant of
     # it is missed. On a loaded machine the scheduler itself runs late, and a reply already
     # queued when it looks counts as on time (reported: scheduler/node.py), so the test asks

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import casadi as ca
 import numpy as np
@@ -364,3 +365,54 @@ def test_sqp_without_statistics_is_a_failed_solve_not_a_crash():
     ref = Ocp(solver="ipopt", **kw).solve(xi, bound=bound)
     assert sol.solver == "sqp+ipopt" and sol.status == ref.status == SolveStatus.OPTIMAL
     np.testing.assert_allclose(sol.u, ref.u, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- deadlines
+
+
+@pytest.mark.parametrize("path", [{}, {"method": "nlp"}, {"solver": "ipopt"}])
+def test_a_solve_whose_deadline_has_passed_is_not_started(path):
+    ocp = make_ocp(3, contraction=True, **path)
+    bound = 0.9 * float(X0 @ P @ X0)
+    cut = ocp.solve(X0, bound=bound, deadline_ns=time.perf_counter_ns() - 1)
+    assert cut.status == SolveStatus.DEADLINE_CUT and cut.solver == "cut"
+    assert cut.iterations == 0 and np.isnan(cut.u).all() and cut.u.shape == (3, 1)
+    again = ocp.solve(X0, bound=bound)  # the deadline was for that solve only
+    assert again.ok
+    np.testing.assert_allclose(
+        again.u, make_ocp(3, contraction=True, **path).solve(X0, bound=bound).u, atol=1e-12
+    )
+
+
+def test_a_far_deadline_changes_nothing():
+    ocp = pendulum_ocp(3)
+    xi = np.array([-0.2, 0.3])
+    free = ocp.solve(xi, bound=0.8 * V_pend(xi))
+    timed = pendulum_ocp(3).solve(
+        xi, bound=0.8 * V_pend(xi), deadline_ns=time.perf_counter_ns() + 60 * 10**9
+    )
+    assert free.ok and timed.ok and timed.iterations == free.iterations
+    np.testing.assert_array_equal(timed.u, free.u)
+
+
+def test_the_general_path_stops_at_the_first_iteration_past_its_deadline():
+    """The iteration callback reads the deadline's clock once per iteration of the phase-1
+    SQP, the main SQP and IPOPT; a clock that passes the deadline at its k-th reading stops
+    the solver there: k iterations, status DEADLINE_CUT, and no IPOPT after the stopped SQP."""
+    xi = np.array([-0.2, 0.3])
+    bound = 0.8 * V_pend(xi)
+    full = pendulum_ocp(3).solve(xi, bound=bound)
+    assert full.ok and full.iterations >= 3  # enough iterations to stop in the middle
+    for k in range(1, full.iterations):
+        ocp = pendulum_ocp(3)
+        readings = []
+
+        def clock(readings=readings, k=k):
+            readings.append(None)
+            return 10**18 if len(readings) >= k else 0
+
+        ocp._deadline.clock = clock
+        cut = ocp.solve(xi, bound=bound, deadline_ns=time.perf_counter_ns() + 60 * 10**9)
+        assert cut.status == SolveStatus.DEADLINE_CUT, (k, cut)
+        assert len(readings) == k and cut.iterations < k <= full.iterations
+        assert "_ipopt" not in ocp.__dict__

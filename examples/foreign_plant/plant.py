@@ -263,7 +263,13 @@ def main(argv: list[str] | None = None) -> int:
                     node.log(node.key("channel", "event"), ev)
             lp.pos = adv.t
             if adv.granted:
-                meas = pb.Measurement(loop=lp.index, t=adv.t, stamp_ns=time.time_ns(), x=lp.x)
+                meas = pb.Measurement(
+                    loop=lp.index,
+                    t=adv.t,
+                    stamp_ns=time.time_ns(),
+                    x=lp.x,
+                    solve_deadline_ns=adv.solve_deadline_ns,
+                )
                 node.publish(node.key("loop", lp.name, "measurement"), meas)
     # the end: final status, the last records, the recorder's ack
     stop_flush.set()

@@ -63,7 +63,10 @@ key                                meaning
                                    ``FALLBACK_HOLD`` (split in ``.fallback_zero``,
                                    ``.fallback_hold``)
 ``.solves``                        replies that carry SolverStats
-``.infeasible_solves``             replies whose ``stats.status`` is not ``OPTIMAL``
+``.infeasible_solves``             replies whose ``stats.status`` is neither ``OPTIMAL`` nor
+                                   ``DEADLINE_CUT``
+``.deadline_cuts``                 replies whose solve was cut at the end of its tick (real
+                                   time; the tail of the plan went out, or nothing)
 ``.solver_time_ms``                ``{"p50", "p95", "max"}`` of ``stats.solve_time_ns``
 ``.window``                        ``{"start_tick", "end_tick"}``: ticks ``start <= t < end``
                                    (end ``null`` = to the end); default start = M (after
@@ -165,6 +168,7 @@ def loop_summary(
         "fallback_hold": counts.fallback_hold,
         "solves": counts.solves,
         "infeasible_solves": counts.infeasible,
+        "deadline_cuts": counts.deadline_cuts,
         "solver_time_ms": percentiles(rp.solve_time_ns[solved] / 1e6),
         "window": {"start_tick": start if start is not None else 0, "end_tick": end},
         "max_abs_x": [float(v) for v in np.abs(xw).max(axis=0)] if len(xw) else [],

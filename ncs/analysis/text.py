@@ -124,8 +124,9 @@ def format_text(report: dict[str, Any]) -> str:
             f"{lp['delayed']} delayed, {lp['stale_sequences']} stale",
             f"  underruns    {lp['underruns']} (fallback zero {lp['fallback_zero']}, "
             f"hold {lp['fallback_hold']}) in {lp['states']} ticks",
-            f"  solves       {lp['solves']}, {lp['infeasible_solves']} infeasible; "
-            f"solver time {_pct(lp['solver_time_ms'], 'ms')}",
+            f"  solves       {lp['solves']}, {lp['infeasible_solves']} infeasible"
+            + (f", {lp['deadline_cuts']} cut at their deadline" if lp.get("deadline_cuts") else "")
+            + f"; solver time {_pct(lp['solver_time_ms'], 'ms')}",
             f"  max |x_i|    {mx} over {win}",
             f"  cost         sum V(x(t)) = {lp['cost']:.6g} ({lp['cost_in_window']:.6g} over "
             f"the window); final V = {_g(lp['final_v'])} at t = {_g(lp['final_tick'], 'd')}",

@@ -1,0 +1,175 @@
+"""Real time with real processes: a burst of misses does not cascade (issue 17).
+
+A real-time run of one loop (spec §6's perturbed plant, Algorithm 2, every tick granted) over
+Zenoh; the test's own session joins the launcher's hub and watches the plant's measurements
+on the bus. When the loop reaches tick :data:`STALL_AT` the controller process is stopped
+(SIGSTOP) and resumed (SIGCONT) once the plant has measured :data:`STALL_TICKS` more ticks:
+a controller stalled for that many ticks, with the bus and the clock going on. The length
+of the burst is what the test observes, not a sleep.
+
+What must hold, from the recording:
+
+* until the first deadline miss, the run is the in-process run (``ncs simulate``), state
+  for state;
+* after the burst the controller answers the newest measurement and skips the backlog
+  (``SKIPPED_MEASUREMENT`` covering ticks of the burst), instead of working through it;
+* ``V(x(t))`` returns under its pre-burst level (the largest ``V`` of the
+  :data:`BEFORE` ticks before the burst) within ``R = M (ceil(ln(V_peak / V_pre) / ln(1 / c))
+  + 2)`` ticks of the burst's end: the contraction ``V(x(t_block + M)) <= c V(x(t_block))``
+  that Algorithm 2 enforces (spec §4), from the first block after the burst, needs that many
+  blocks to bring the peak back, plus one block for the backlog and one for the block under
+  way at the burst's end. A cascade (late replies making the state grow, making solves
+  fail, ...) never returns.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import signal
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+from busutil import messages
+
+from bus.net import NetConfig, free_port, open_session
+from ncs.launch.launcher import launch
+from ncs.simulate import simulate
+from schemas import keys
+from schemas import scenario as sc
+from schemas.messages import ChannelEventKind, Measurement, NodeStatus, decode
+
+pytestmark = pytest.mark.integration
+
+STALL_AT = 200  # the tick whose measurement stops the controller
+STALL_TICKS = 20  # the ticks the plant measures while the controller is stopped
+BEFORE = 40  # the pre-burst level is the largest V over this many ticks
+PERIOD_S = 0.01
+GRANT = re.compile(r"to the grant at t=(\d+)")
+TICKS = 600
+
+SCENARIO = """
+[run]
+ticks = {ticks}
+seed = 5
+mode = "realtime"
+tick_period_s = {period}
+
+[channel]
+schedule = "all"
+
+[[loops]]
+name = "a"
+model = "reference"
+plant = "reference-perturbed"
+x0 = [-1.0, 1.0, 1.0]
+P = [[1.0, 0.0, 0.25], [0.0, 1.0, 0.25], [0.25, 0.25, 1.0]]
+c = 0.9
+algorithm = 2
+M = 6
+"""
+
+
+class Staller:
+    """Watches the bus; stops the controller at STALL_AT, resumes it STALL_TICKS later."""
+
+    def __init__(self, run_id: str) -> None:
+        self.run_id = run_id
+        self.pid: int | None = None
+        self.stopped_at: int | None = None  # the tick whose measurement stopped it
+        self.resumed_at: int | None = None
+        self.lock = threading.Lock()
+
+    def on_status(self, sample) -> None:
+        st = decode(NodeStatus, sample.payload.to_bytes())
+        if st.node == "controller/a" and st.pid:
+            self.pid = st.pid
+
+    def on_measurement(self, sample) -> None:
+        t = decode(Measurement, sample.payload.to_bytes()).t
+        with self.lock:
+            if self.pid is None:
+                return
+            if self.stopped_at is None and t >= STALL_AT:
+                os.kill(self.pid, signal.SIGSTOP)
+                self.stopped_at = t
+            elif self.resumed_at is None and self.stopped_at is not None:
+                if t >= self.stopped_at + STALL_TICKS:
+                    os.kill(self.pid, signal.SIGCONT)
+                    self.resumed_at = t
+
+    def resume(self) -> None:  # whatever happened: never leave a stopped process behind
+        with self.lock:
+            if self.pid is not None and self.stopped_at is not None and self.resumed_at is None:
+                os.kill(self.pid, signal.SIGCONT)
+
+
+def test_a_stalled_controller_does_not_make_misses_cascade(tmp_path: Path) -> None:
+    path = tmp_path / "stall.toml"
+    path.write_text(SCENARIO.format(ticks=TICKS, period=PERIOD_S))
+    scenario = sc.load(path)
+    run_id, port = keys.new_run_id(), free_port()
+    staller = Staller(run_id)
+    done = threading.Event()
+
+    def watch() -> None:
+        net = NetConfig(connect=(f"tcp/127.0.0.1:{port}",))
+        while not done.is_set():
+            try:
+                session = open_session(net)
+                break
+            except Exception:  # noqa: BLE001 - the hub is not listening yet
+                done.wait(0.05)
+        else:
+            return
+        with session:
+            subs = [
+                session.declare_subscriber(keys.every_node(run_id), staller.on_status),
+                session.declare_subscriber(keys.measurement(run_id, "a"), staller.on_measurement),
+            ]
+            done.wait()
+            for s in subs:
+                s.undeclare()
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        rep = launch(scenario, out=tmp_path / "stall.mcap", run_id=run_id, port=port, timeout_s=120)
+    finally:
+        staller.resume()
+        done.set()
+        watcher.join(10)
+    assert rep.returncode == 0, rep.message
+    b0, b1 = staller.stopped_at, staller.resumed_at
+    assert b0 is not None and b1 is not None, "the controller was never stopped and resumed"
+
+    states = sorted((m for _, m in messages(rep.out, "/loop/a/state")), key=lambda s: s.t)
+    assert [s.t for s in states] == list(range(TICKS))
+    v = np.array([s.v for s in states])
+    assert np.isfinite(v).all()
+    v_pre = float(v[b0 - BEFORE : b0].max())
+    v_peak = float(v[b0 : b1 + 1].max())
+    lp = scenario.loops[0]
+    blocks = max(0, math.ceil(math.log(v_peak / v_pre) / math.log(1 / lp.c)))
+    R = lp.M * (blocks + 2)
+    back = next((t for t in range(b1, TICKS) if v[t] <= v_pre), None)
+    assert back is not None and back <= b1 + R, (b0, b1, v_pre, v_peak, R, back)
+
+    events = [m for _, m in messages(rep.out, "/channel/event")]
+    skipped = {t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT for t in e.ticks}
+    assert skipped & set(range(b0, b1 + 1)), "the backlog of the burst was not skipped"
+    misses = [e for e in events if e.kind == ChannelEventKind.DEADLINE_MISS]
+    assert misses, "a stalled controller made no deadline miss?"
+    # until the first miss the real-time run is the in-process one, state for state
+    first_miss = min(int(GRANT.search(e.detail).group(1)) for e in misses)
+    ref = simulate(scenario).loops["a"].states
+    for s in states[: min(first_miss, b0)]:  # u(first_miss) is already the fallback
+        assert s.x == ref[s.t].x and s.u == ref[s.t].u, s
+    print(
+        f"burst t={b0}..{b1}: V_pre {v_pre:.3g}, V_peak {v_peak:.3g}, bound R = {R} ticks, "
+        f"back under V_pre at t={back} ({back - b1} ticks after); "
+        f"{len(misses)} misses, {len(skipped)} measurements skipped"
+    )
