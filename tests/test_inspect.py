@@ -73,9 +73,9 @@ def chunked_run(sim_run, tmp_path_factory) -> Path:
     return out
 
 
-def run_json(capsys, *argv: str) -> dict:
+def run_json(capsys, *argv: str, code: int = 0) -> dict:
     capsys.readouterr()
-    assert cli.main(["inspect", *argv, "--json"]) == 0
+    assert cli.main(["inspect", *argv, "--json"]) == code
     return json.loads(capsys.readouterr().out)
 
 
@@ -329,7 +329,7 @@ def test_chunked_copy_reads_the_same(sim_run, chunked_run):
 
 def test_truncated_file_is_read_as_far_as_intact(chunked_run, tmp_path, capsys, caplog):
     short = cut(chunked_run, tmp_path / "cut.mcap", 0.5)  # inside the chunks, before the summary
-    report = run_json(capsys, str(short))
+    report = run_json(capsys, str(short), code=1)  # a file cut short: its numbers are partial
     f = report["file"]
     assert f["truncated"] is True
     assert any("stopped reading" in w for w in f["warnings"]), f["warnings"]
@@ -343,7 +343,7 @@ def test_truncated_file_is_read_as_far_as_intact(chunked_run, tmp_path, capsys, 
     for name, lp in report["loops"].items():  # the loop numbers cover what was read
         assert lp["states"] == want.get(f"/loop/{name}/state", 0)
     capsys.readouterr()
-    assert cli.main(["inspect", str(short)]) == 0
+    assert cli.main(["inspect", str(short)]) == 1
     text = capsys.readouterr().out
     assert text.startswith("WARNING: ") and "truncated" in text
 

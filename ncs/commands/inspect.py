@@ -48,5 +48,7 @@ def cmd_inspect(args: argparse.Namespace, *, out: Callable[[str], Any] | None = 
         if args.json
         else format_text(report)
     )
-    # a recording its recorder found incomplete is no basis for numbers: say so by the code
-    return EXIT_FAILED if report["recording"]["complete"] is False else EXIT_OK
+    # a recording its recorder found incomplete, or a file cut short, is no basis for
+    # numbers: say so by the exit code as well
+    bad = report["recording"]["complete"] is False or report["file"]["truncated"]
+    return EXIT_FAILED if bad else EXIT_OK
