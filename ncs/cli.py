@@ -36,20 +36,53 @@ def build_parser() -> argparse.ArgumentParser:
         description="Networked-control co-simulator: fs-CLF MPC loops sharing one scheduled "
         "channel over Zenoh, recorded to MCAP.",
     )
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument("--version", action=_Version, nargs=0, help="print the versions and exit")
+    _verbosity(p, default=0)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in COMMANDS:
         module.register(sub)
+    for sp in sub.choices.values():  # -v / -q after the sub-command as well
+        _verbosity(sp, default=argparse.SUPPRESS)
     return p
+
+
+def _verbosity(p: argparse.ArgumentParser, *, default) -> None:
+    p.add_argument(
+        "-v", "--verbose", action="count", default=default, help="more log output (-vv: debug)"
+    )
+    p.add_argument(
+        "-q",
+        "--quiet",
+        action="count",
+        default=default,
+        help="errors only: no warnings, no progress, no summary",
+    )
+
+
+class _Version(argparse.Action):
+    """``--version``, printed as one line (argparse's own action wraps it)."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        print(version_text())
+        parser.exit(0)
+
+
+def version_text() -> str:
+    """``ncs-cosim X.Y.Z`` and the versions of what it runs on (as a recording holds them)."""
+    from schemas.versions import versions
+
+    v = versions()
+    own = v.pop("ncs-cosim", "unknown")
+    return f"ncs-cosim {own} ({', '.join(f'{k} {x}' for k, x in sorted(v.items()))})"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.WARNING - 10 * min(args.verbose, 2),
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    level = logging.ERROR if args.quiet else logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    if args.quiet and hasattr(args, "no_progress"):
+        args.no_progress = True
     try:
         return args.func(args)
     except (NcsError, KeyboardInterrupt) as exc:

@@ -25,12 +25,15 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from ncs import cli
 from ncs.analysis.report import FORMAT, inspect_recording
 from ncs.commands.argtypes import tick_window as parse_window
+from ncs.recording.reader import open_recording
 from ncs.recording.writer import RecordingWriter
 from schemas import keys
 from schemas.messages import (
     ChannelEventKind,
     ControllerReply,
     InputSource,
+    NodeState,
+    NodeStatus,
     ReplyKind,
     SolveStatus,
     decode,
@@ -418,6 +421,17 @@ def ncs_run(scenario: Path, out: Path, *extra: str) -> Path:
         cwd=ROOT,
     )
     assert proc.returncode == 0, proc.stderr
+    # the final summary: what the scheduler and the recorder said last, as recorded
+    statuses = {
+        st.node: st.detail
+        for _t, _s, _ns, data in open_recording(out).iter()
+        if _t in ("/node/scheduler", "/node/recorder")
+        for st in [decode(NodeStatus, data)]
+        if st.state == NodeState.DONE
+    }
+    for node, detail in statuses.items():
+        assert f"  {node}: {detail.strip()}" in proc.stdout.splitlines(), proc.stdout
+    assert "count check ok" in statuses.get("recorder", "")
     return out
 
 

@@ -105,6 +105,16 @@ def _started(scenario: sc.Scenario, kids, logdir: Path) -> None:
             )
 
 
+def summary_lines(finals: dict[str, str]) -> list[str]:
+    """What the scheduler and the recorder said last (deadline misses, the count check)."""
+    out = []
+    if sched := finals.get("scheduler", "").strip():
+        out.append(f"scheduler: {sched}")
+    if rec := finals.get("recorder", "").strip():
+        out.append(f"recorder: {rec}")
+    return out
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)  # errors: exit 2 before any process starts
     if args.connect:
@@ -152,6 +162,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             f"ncs run: {rep.ticks_seen} ticks of {len(scenario.loops)} loops in "
             f"{rep.wall_s:.2f} s (start-up {rep.startup_s:.2f} s), recorded {rep.out}{kept}"
         )
+        if not args.quiet:
+            for line in summary_lines(rep.finals):
+                print(f"  {line}")
     else:
         print(f"ncs run: {rep.message}", file=sys.stderr)
     return rep.returncode

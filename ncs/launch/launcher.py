@@ -62,6 +62,7 @@ class RunReport:
     children: dict[str, int] = field(default_factory=dict)
     message: str = ""
     logdir: Path | None = None  # kept: the run failed, or keep_logs
+    finals: dict[str, str] = field(default_factory=dict)  # scheduler/recorder: final detail
 
 
 class _Watch:
@@ -73,11 +74,13 @@ class _Watch:
         self.stop_ns = 0  # scheduler's clock (ours may hear of them late)
         self.tick = 0
         self.stop: RunStop | None = None
+        self.finals: dict[str, str] = {}  # node -> the detail of its final status
         self.bar = progress(total, "ncs run", disabled=not show_progress)
         self.lock = threading.Lock()
         self._subs = [
             session.declare_subscriber(keys.run_start(run_id), self._on_start),
             session.declare_subscriber(keys.node_status(run_id, "scheduler"), self._on_status),
+            session.declare_subscriber(keys.node_status(run_id, "recorder"), self._on_status),
             session.declare_subscriber(keys.run_stop(run_id), self._on_stop),
         ]
 
@@ -94,7 +97,9 @@ class _Watch:
             st = decode(NodeStatus, sample.payload.to_bytes())
         except Exception:  # noqa: BLE001
             return
-        if st.state == NodeState.RUNNING and st.tick > self.tick:
+        if st.state in (NodeState.DONE, NodeState.FAILED):
+            self.finals[st.node] = st.detail
+        elif st.node == "scheduler" and st.state == NodeState.RUNNING and st.tick > self.tick:
             self._set(st.tick)
 
     def _on_stop(self, sample) -> None:
@@ -217,6 +222,7 @@ def launch(
         children=codes,
         message=message,
         logdir=kept,
+        finals=dict(watch.finals),
     )
 
 

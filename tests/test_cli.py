@@ -1,0 +1,63 @@
+"""The command line's own behaviour: version, verbosity flags, progress without a terminal."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ncs import cli, progress
+from schemas.versions import versions
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_version_names_ours_and_what_it_runs_on() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "ncs.cli", "--version"], capture_output=True, text=True, cwd=ROOT
+    )
+    assert r.returncode == 0, r.stderr
+    line = r.stdout.strip()
+    assert "\n" not in line
+    v = versions()
+    assert line.startswith(f"ncs-cosim {v['ncs-cosim']} (")
+    for pkg in ("casadi", "eclipse-zenoh", "mcap", "numpy"):
+        assert f"{pkg} {v[pkg]}" in line
+
+
+@pytest.mark.parametrize("flags", [["-q"], ["-v"], ["-vv"], ["--quiet"]])
+def test_verbosity_flags_work_after_the_sub_command(flags, tmp_path, capsys) -> None:
+    out = tmp_path / "x.csv"
+    scenario = str(ROOT / "scenarios" / "round-robin.toml")
+    assert cli.main(["simulate", scenario, "--ticks", "6", "--csv", str(out), *flags]) == 0
+    assert cli.main([*flags, "simulate", scenario, "--ticks", "6", "--csv", str(out)]) == 0
+    assert out.read_text().startswith("loop,")
+
+
+def test_without_a_terminal_progress_is_a_line_every_few_seconds(capsys, monkeypatch) -> None:
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False, raising=False)
+    shown = progress.progress(5000, "ncs run")
+    assert isinstance(shown, progress._Lines) and shown.every_s == progress.LINE_EVERY_S
+    lines = progress._Lines(5000, "ncs run", "tick", every_s=0.0)
+    lines.set(0)  # start-up: nothing to say yet
+    assert capsys.readouterr().err == ""
+    lines.set(1000)
+    lines.set(2500)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0] == "ncs run: 1000/5000 ticks (20 %)"  # no rate before a second point
+    m = re.fullmatch(r"ncs run: 2500/5000 ticks \(50 %\), (\d+) ticks/s, ETA (.+)", err[1])
+    assert m, err
+
+
+def test_on_a_terminal_the_bar_waits_for_the_first_progress(monkeypatch, capsys) -> None:
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    bar = progress.progress(5000, "ncs run")
+    assert isinstance(bar, progress._Bar)
+    bar.set(0)
+    assert bar._bar is None  # start-up shows no 0/5000 with an ETA of hours
+    bar.set(10)
+    assert bar._bar is not None and bar._bar.n == 10
+    bar.close()
