@@ -48,6 +48,8 @@ from bus.records import RecordLog
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import ProtocolError, RunError
+from schemas.foxglove import Log as FoxgloveLog
+from schemas.foxglove import LogLevel
 from schemas.messages import (
     Batch,
     BatchEntry,
@@ -90,6 +92,38 @@ class Lost(RunError):
         self.who = who
 
 
+class RecordedLog(logging.Handler):
+    """The node's log lines (INFO and up) into its recording, as ``foxglove.Log`` messages on
+    ``ncs/<run>/log/<node>``: Foxglove's Log panel shows them beside the run's data."""
+
+    def __init__(self, node: Node, level: int = logging.INFO) -> None:
+        super().__init__(level)
+        self.node = node
+        self.key = keys.log(node.run_id, node.node)
+        self._busy = threading.local()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if getattr(self._busy, "on", False):  # a log line while recording one: not again
+            return
+        self._busy.on = True
+        try:
+            self.node.log(
+                self.key,
+                FoxgloveLog(
+                    stamp_ns=int(record.created * 1e9),
+                    level=LogLevel.of(record.levelno),
+                    message=record.getMessage(),
+                    name=self.node.node,
+                    file=record.pathname,
+                    line=record.lineno,
+                ),
+            )
+        except Exception:  # noqa: BLE001 - a log line must never break the node
+            pass
+        finally:
+            self._busy.on = False
+
+
 class Node:
     def __init__(
         self,
@@ -113,6 +147,7 @@ class Node:
         self.context: RunContext | None = None  # set by the node's serve: validates input
         self.recording = role != "recorder"  # the recorder writes its own messages itself
         self.records: RecordLog | None = None
+        self._log_handler: RecordedLog | None = None
         # where the records of a node that keeps no record log go: (key, bytes, publish ns)
         self.sink: Any = None
         self._pubs: dict[str, Any] = {}
@@ -173,6 +208,8 @@ class Node:
             self._keep.append(
                 self.session.declare_subscriber(keys.ack(self.run_id, self.node), self._on_ack)
             )
+        self._log_handler = RecordedLog(self)  # into the records, or the recorder's sink
+        logging.getLogger().addHandler(self._log_handler)
         return self
 
     def _on_ack(self, sample: Any) -> None:
@@ -185,6 +222,9 @@ class Node:
             self._ack.set()
 
     def __exit__(self, *exc: object) -> None:
+        if self._log_handler is not None:
+            logging.getLogger().removeHandler(self._log_handler)
+            self._log_handler = None
         if self.records is not None:
             self.records.close()
         for obj in reversed(self._keep):
@@ -307,7 +347,11 @@ class Node:
                 self._put(keys.batch(self.run_id, kind, self.node), encode(batch))
 
     def status(self, state: NodeState, detail: str = "", *, tick: int = 0) -> None:
-        """Publish this node's NodeStatus (also recorded) with its counts so far."""
+        """Publish this node's NodeStatus (also recorded) with its counts so far; READY and
+        the final states are log lines too (and so in the recording, counted)."""
+        if state != NodeState.RUNNING:
+            level = logging.ERROR if state == NodeState.FAILED else logging.INFO
+            log.log(level, "%s %s%s", self.node, state.name, f": {detail}" if detail else "")
         with self._lock:
             published = dict(self.published)
         msg = NodeStatus(

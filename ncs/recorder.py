@@ -40,7 +40,15 @@ from schemas import keys
 from schemas import messages as m
 from schemas import scenario as sc
 from schemas.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, ProtocolError, RunError
-from schemas.messages import NodeState, NodeStatus, RecordAck, RunStop
+from schemas.foxglove import LOG_SCHEMA, Log, LogLevel
+from schemas.messages import (
+    ChannelEvent,
+    ChannelEventKind,
+    NodeState,
+    NodeStatus,
+    RecordAck,
+    RunStop,
+)
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +62,9 @@ _FINAL = (NodeState.DONE, NodeState.FAILED)
 class Recorder:
     """Writes record batches into the MCAP file and keeps the counts per node and key."""
 
-    def __init__(self, writer, run_id: str) -> None:
-        self.writer, self.run_id = writer, run_id
+    def __init__(self, writer, run_id: str, loops: tuple[str, ...] = ()) -> None:
+        self.writer, self.run_id, self.loops = writer, run_id, loops
+        self.channel_log = keys.topic(keys.log(run_id, keys.CHANNEL_LOG))
         self.counts: Counter[str] = Counter()  # per topic, all nodes
         self.by_node: dict[str, Counter[str]] = defaultdict(Counter)
         self.next_seq: dict[str, int] = {}
@@ -96,8 +105,27 @@ class Recorder:
         self.by_node[node][key] += 1
         if not schema:
             self.invalid += 1
+        elif schema == "ncs.v1.ChannelEvent":
+            self._channel_log(data, log_ns)
+            if self.live is not None:
+                self._control(key, schema, data, log_ns)
         elif schema in ("ncs.v1.NodeStatus", "ncs.v1.RunStop") or self.live is not None:
             self._control(key, schema, data, log_ns)
+
+    def _channel_log(self, data: bytes, log_ns: int) -> None:
+        """A channel event again as a foxglove.Log line on ``/log/channel`` (Foxglove's Log
+        panel): derived by the recorder, so in no node's counts."""
+        try:
+            ev = m.decode(ChannelEvent, data)
+            line = m.encode(channel_log_line(ev, self.loops))
+        except ProtocolError as exc:  # the event itself is recorded: only its copy is lost
+            log.warning("no log line for a channel event: %s", exc)
+            return
+        self.writer.write(
+            self.channel_log, LOG_SCHEMA, line, log_time_ns=log_ns,
+            publish_time_ns=ev.stamp_ns or log_ns,
+        )  # fmt: skip
+        self.counts[self.channel_log] += 1
 
     def _control(self, key: str, schema: str, data: bytes, log_ns: int) -> None:
         try:
@@ -151,6 +179,28 @@ class Recorder:
         if self.gaps.get(node):
             out.append(f"{node}: record batches lost: {', '.join(self.gaps[node])}")
         return out
+
+
+_EVENT_LEVEL = {
+    ChannelEventKind.IDLE_SLOT: LogLevel.DEBUG,
+    ChannelEventKind.UNUSED_GRANT: LogLevel.DEBUG,
+    ChannelEventKind.DELAY: LogLevel.INFO,
+    ChannelEventKind.PROTOCOL_ERROR: LogLevel.ERROR,
+    ChannelEventKind.DIVERGED: LogLevel.ERROR,
+}
+
+
+def channel_log_line(ev: ChannelEvent, loops: tuple[str, ...]) -> Log:
+    """A channel event as a log line: ``t=12 deadline_miss: ...``, named after its loop."""
+    who = "channel"
+    if ev.loop is not None and 0 <= ev.loop < len(loops):
+        who = f"channel/{loops[ev.loop]}"
+    return Log(
+        stamp_ns=ev.stamp_ns,
+        level=_EVENT_LEVEL.get(ev.kind, LogLevel.WARNING),
+        message=f"t={ev.t} {ev.kind.name.lower()}: {ev.detail}",
+        name=who,
+    )
 
 
 def live_logger(scenario: sc.Scenario, run_id: str, target: str):
@@ -220,7 +270,7 @@ def serve(
     writer = open_writer(
         out, run_metadata(scenario, run_id=run_id, kind="bus", mode=mode, ticks=ticks)
     )
-    rec = Recorder(writer, run_id)
+    rec = Recorder(writer, run_id, tuple(lp.name for lp in scenario.loops))
     node.sink = lambda key, data, stamp: rec.write(
         key, data, time.time_ns(), stamp or time.time_ns(), "recorder"
     )

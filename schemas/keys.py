@@ -20,6 +20,9 @@ and keys that only the recording holds (a node logs them, nobody receives them):
     ncs/<run>/loop/<loop>/state            PlantState       plant: what it did at a tick
     ncs/<run>/channel/event                ChannelEvent     any node: drops, underruns, ...
     ncs/<run>/channel/apply                Apply            (recordings made before Advance)
+    ncs/<run>/log/<node>                   foxglove.Log     a node's log lines (Foxglove's
+                                           Log panel); log/channel: the recorder's copy of
+                                           every channel event as a log line
 
 Batches, record batches and acks are never MCAP topics: the recorder records each entry on
 its own key. A key's MCAP topic, and its Rerun entity path, is the key without its
@@ -42,6 +45,7 @@ from datetime import UTC, datetime
 
 from schemas import messages as m
 from schemas.errors import ConfigError, ProtocolError
+from schemas.foxglove import Log
 
 ROOT = "ncs"
 
@@ -64,6 +68,7 @@ KIND_SCHEMA: dict[str, type | None] = {
     "advance": m.Advance,
     "record": m.RecordBatch,
     "ack": m.RecordAck,
+    "log": Log,
 }
 
 # (kind, fixed tail) for keys ncs/<run>/<a>/<b> without a variable part
@@ -76,7 +81,14 @@ _FIXED: dict[tuple[str, str], str] = {
 }
 _LOOP_KINDS = ("advance", "measurement", "reply", "state")
 # first segment after the run -> kind, for keys ncs/<run>/<segment>/<node>
-_NODE_KEYS = {"node": "node_status", "alive": "liveliness", "record": "record", "ack": "ack"}
+_NODE_KEYS = {
+    "node": "node_status",
+    "alive": "liveliness",
+    "record": "record",
+    "ack": "ack",
+    "log": "log",
+}
+CHANNEL_LOG = "channel"  # the "node" of log/channel: channel events as log lines
 # batch kind -> the kind (of KIND_SCHEMA) every entry of such a batch must have
 BATCH_KINDS: dict[str, str] = {
     "advance": "advance",
@@ -170,6 +182,11 @@ def node_status(run_id: str, node: str) -> str:
 def liveliness(run_id: str, node: str) -> str:
     """``ncs/<run>/alive/<node>``: a node's liveliness token."""
     return f"{_run(run_id)}/alive/{check_node_name(node)}"
+
+
+def log(run_id: str, node: str) -> str:
+    """``ncs/<run>/log/<node>``: a node's log lines (foxglove.Log), recorded only."""
+    return f"{_run(run_id)}/log/{check_node_name(node)}"
 
 
 def record(run_id: str, node: str) -> str:

@@ -20,7 +20,9 @@ fields dicts, enums :class:`enum.IntEnum` with the proto's value prefix dropped:
 * :func:`decode_proto` is the fast path for bulk readers: it returns the raw protobuf object
   and only checks the wire format.
 * :func:`file_descriptor_set` is the MCAP schema data; :data:`MESSAGE_TYPES` maps full schema
-  names (``"ncs.v1.Tick"``) to dataclasses.
+  names (``"ncs.v1.Tick"``) to dataclasses. :data:`FOREIGN_TYPES` holds the messages of
+  other contracts that recordings carry (``foxglove.Log``, :mod:`schemas.foxglove`): the
+  same functions encode and decode them.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
 from google.protobuf.message import Message as ProtoMessage
 
+from schemas import foxglove as _fox
 from schemas import messages_pb2 as _pb
 from schemas import messages_types as _t
 from schemas.errors import ProtocolError
@@ -69,7 +72,15 @@ _FILE_PROTO = descriptor_pb2.FileDescriptorProto()
 _pb.DESCRIPTOR.CopyToProto(_FILE_PROTO)
 _FDS_BYTES = descriptor_pb2.FileDescriptorSet(file=[_FILE_PROTO]).SerializeToString()
 
-_BY_NAME: dict[str | type, type] = {**MESSAGE_TYPES, **{c: c for c in MESSAGE_TYPES.values()}}
+# messages of other contracts that recordings carry (schemas.foxglove), by full name
+FOREIGN_TYPES: dict[str, type] = {_fox.LOG_SCHEMA: _fox.Log}
+_ALL_TYPES = {**MESSAGE_TYPES, **FOREIGN_TYPES}
+_BY_NAME: dict[str | type, type] = {**_ALL_TYPES, **{c: c for c in _ALL_TYPES.values()}}
+_PB_CLASSES = {**_t.PB_CLASSES, _fox.Log: _fox.LogPb}
+_TO_PB = {**_t.TO_PB, _fox.Log: _fox.to_proto}
+_FROM_PB = {**_t.FROM_PB, _fox.Log: _fox.from_proto}
+_UNKNOWN = {**_t.UNKNOWN, _fox.Log: _fox.has_unknown}
+_DESCRIPTOR_SETS = {_fox.LOG_SCHEMA: _fox.descriptor_set()}
 
 
 def file_descriptor_proto() -> descriptor_pb2.FileDescriptorProto:
@@ -79,9 +90,15 @@ def file_descriptor_proto() -> descriptor_pb2.FileDescriptorProto:
     return copy
 
 
-def file_descriptor_set() -> bytes:
-    """Serialized ``FileDescriptorSet`` holding the one file: the MCAP schema data."""
-    return _FDS_BYTES
+def file_descriptor_set(schema: str | None = None) -> bytes:
+    """Serialized ``FileDescriptorSet`` of the file that defines ``schema``: the MCAP schema
+    data (default: ``ncs/v1/messages.proto``, every ``ncs.v1`` message)."""
+    if schema is None or schema in MESSAGE_TYPES:
+        return _FDS_BYTES
+    data = _DESCRIPTOR_SETS.get(schema)
+    if data is None:
+        raise ProtocolError(f"unknown schema {schema!r}")
+    return data
 
 
 def _type(schema: str | type) -> type:
@@ -93,12 +110,12 @@ def _type(schema: str | type) -> type:
 
 def proto_class(schema: str | type) -> type[ProtoMessage]:
     """The protobuf message class for a full schema name (``"ncs.v1.Tick"``) or dataclass."""
-    return _t.PB_CLASSES[_type(schema)]
+    return _PB_CLASSES[_type(schema)]
 
 
 def to_proto(msg: Any) -> ProtoMessage:
     """The protobuf object for a message dataclass."""
-    conv = _t.TO_PB.get(type(msg))
+    conv = _TO_PB.get(type(msg))
     if conv is None:
         raise TypeError(f"{type(msg).__name__} is not an ncs message type")
     try:
@@ -114,7 +131,7 @@ def encode(msg: Any) -> bytes:
 
 def _parse(cls: type, data: bytes) -> Any:
     try:
-        return _t.PB_CLASSES[cls].FromString(data)
+        return _PB_CLASSES[cls].FromString(data)
     except DecodeError as e:
         raise ProtocolError(f"{cls.schema_name}: {len(data)} bytes are not valid: {e}") from None
     except TypeError as e:
@@ -125,11 +142,11 @@ def _parse(cls: type, data: bytes) -> Any:
 
 def from_proto(pb: Any) -> Any:
     """The dataclass for a protobuf object; inconsistent content raises ProtocolError."""
-    cls = MESSAGE_TYPES.get(pb.DESCRIPTOR.full_name)
-    if cls is None or type(pb) is not _t.PB_CLASSES[cls]:
+    cls = _ALL_TYPES.get(pb.DESCRIPTOR.full_name)
+    if cls is None or type(pb) is not _PB_CLASSES[cls]:
         raise ProtocolError(f"unknown schema {pb.DESCRIPTOR.full_name!r}")
     try:
-        return _t.FROM_PB[cls](pb)
+        return _FROM_PB[cls](pb)
     except (ValueError, TypeError) as e:
         raise ProtocolError(f"{cls.schema_name}: invalid message: {e}") from None
 
@@ -142,13 +159,13 @@ def decode(schema: str | type, data: bytes) -> Any:
     """
     cls = _type(schema)
     pb = _parse(cls, data)
-    if _t.UNKNOWN[cls](pb):
+    if _UNKNOWN[cls](pb):
         raise ProtocolError(
             f"{cls.schema_name}: {len(data)} bytes hold fields unknown to the schema "
             "(another message type?)"
         )
     try:
-        return _t.FROM_PB[cls](pb)
+        return _FROM_PB[cls](pb)
     except (ValueError, TypeError) as e:
         raise ProtocolError(f"{cls.schema_name}: invalid message: {e}") from None
 
@@ -164,6 +181,7 @@ def decode_proto(schema: str | type, data: bytes) -> Any:
 
 __all__ = [
     "ENUMS",
+    "FOREIGN_TYPES",
     "MESSAGE_TYPES",
     "MODES",
     "PACKAGE",

@@ -392,6 +392,7 @@ def test_parse_inverts_every_builder(run: str, loop: str, node: str) -> None:
         keys.advance(run, loop): ("advance", loop),
         keys.record(run, node): ("record", node),
         keys.ack(run, node): ("ack", node),
+        keys.log(run, node): ("log", node),
     }
     assert {kind for kind, _ in built.values()} == set(keys.KIND_SCHEMA)
     for key, (kind, name) in built.items():
@@ -408,13 +409,14 @@ def test_schema_table() -> None:
     assert keys.schema_for("ncs/r/loop/a/reply") is m.ControllerReply
     assert keys.schema_for("ncs/r/clock/tick") is m.Tick
     assert keys.schema_for("ncs/r/node/plant/a") is m.NodeStatus
+    assert keys.schema_for("ncs/r/log/plant/a") is m.FOREIGN_TYPES["foxglove.Log"]
     assert {c for c in keys.KIND_SCHEMA.values() if c} == set(m.MESSAGE_TYPES.values()) - {
         m.ControlSequence,
         m.SolverStats,
         m.BatchEntry,
         m.Delivery,
         m.Record,
-    }
+    } | set(m.FOREIGN_TYPES.values())
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "a*", "**", "$x", "a?", "a#", "a b", ".", "..", "é"])

@@ -99,12 +99,14 @@ class RecordingWriter:
             self._channels[topic] = (channel_id, schema_name)
             self._counts[topic] = 0
             return channel_id
-        if schema_name not in messages.MESSAGE_TYPES:
+        if schema_name not in messages.MESSAGE_TYPES and schema_name not in messages.FOREIGN_TYPES:
             raise ProtocolError(f"{self.name}: unknown schema {schema_name!r} for {topic!r}")
         schema_id = self._schema_ids.get(schema_name)
         if schema_id is None:
             schema_id = self._writer.register_schema(
-                name=schema_name, encoding=SCHEMA_ENCODING, data=messages.file_descriptor_set()
+                name=schema_name,
+                encoding=SCHEMA_ENCODING,
+                data=messages.file_descriptor_set(schema_name),
             )
             self._schema_ids[schema_name] = schema_id
         channel_id = self._writer.register_channel(
