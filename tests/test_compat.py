@@ -7,9 +7,11 @@ import csv
 import io
 import json
 import math
+import time
 from pathlib import Path
 
 from busutil import export_csv, simulate_csv
+from mcap.reader import make_reader
 
 from ncs import cli
 
@@ -56,6 +58,21 @@ def test_old_recording_inspects(capsys) -> None:
     assert list(report["loops"]) == ["loop-a", "loop-b", "loop-c"]
     assert [lp["grants"] for lp in report["loops"].values()] == [4, 4, 4]
     assert not report["file"]["truncated"]
+    with open(OLD_RR, "rb") as f:  # the container facts, as the mcap library reads them
+        reader = make_reader(f)
+        header, summary = reader.get_header(), reader.get_summary()
+        names = [m.name for m in reader.iter_metadata()]
+    assert report["file"]["library"] == header.library
+    assert report["file"]["profile"] == header.profile
+    assert report["file"]["metadata"] == names == ["run", "scenario", "versions", "recorder"]
+    assert report["file"]["chunks"] == summary.statistics.chunk_count
+    assert report["file"]["uncompressed_bytes"] == sum(
+        ci.uncompressed_size for ci in summary.chunk_indexes
+    )
+    assert report["start_ns"] == summary.statistics.message_start_time
+    assert report["end_ns"] == summary.statistics.message_end_time
+    sec = summary.statistics.message_start_time // 10**9
+    assert report["start_utc"].startswith(time.strftime("%Y-%m-%dT%H:%M:%S.", time.gmtime(sec)))
 
 
 def test_old_recording_views(tmp_path) -> None:

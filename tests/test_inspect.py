@@ -13,6 +13,7 @@ import os
 import statistics
 import subprocess
 import sys
+import time
 import tomllib
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -287,6 +288,104 @@ def test_invalid_and_undecodable_messages_are_counted(sim_run, tmp_path, caplog)
     assert any("not valid" in r.getMessage() for r in caplog.records)
 
 
+# --------------------------------------------------------------------------- ros2 bag info
+
+
+def container(path: Path) -> dict:
+    """What ``ros2 bag info`` shows of a complete file, read with the mcap library."""
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        header = reader.get_header()
+        summary = reader.get_summary()
+        names = [m.name for m in reader.iter_metadata()]
+    stats = summary.statistics
+    cis = summary.chunk_indexes
+    assert stats.chunk_count == len(cis)
+    comp = sum(ci.compressed_size for ci in cis)
+    uncomp = sum(ci.uncompressed_size for ci in cis)
+    return {
+        "profile": header.profile,
+        "library": header.library,
+        "chunks": stats.chunk_count,
+        "chunk_compression": dict(Counter(ci.compression for ci in cis)),
+        "compressed_bytes": comp,
+        "uncompressed_bytes": uncomp,
+        "compression_ratio": uncomp / comp,
+        "metadata": list(dict.fromkeys(names)),
+        "attachments": stats.attachment_count,
+        "start_ns": stats.message_start_time,
+        "end_ns": stats.message_end_time,
+        "messages": stats.message_count,
+    }
+
+
+def utc_text(ns: int) -> tuple[str, str]:
+    """(ISO 8601 UTC to the ns, ``seconds.nanoseconds``) by the time module, not datetime."""
+    sec, frac = ns // 10**9, ns % 10**9
+    return time.strftime(
+        "%Y-%m-%dT%H:%M:%S", time.gmtime(sec)
+    ) + f".{frac:09d}Z", f"{sec}.{frac:09d}"
+
+
+def check_container(report: dict, want: dict) -> None:
+    f = report["file"]
+    for key in (
+        "profile",
+        "library",
+        "chunks",
+        "chunk_compression",
+        "compressed_bytes",
+        "uncompressed_bytes",
+        "metadata",
+        "attachments",
+    ):
+        assert f[key] == want[key], key
+    assert f["compression_ratio"] == pytest.approx(want["compression_ratio"], rel=1e-12)
+    assert f["compression"] == sorted(want["chunk_compression"])
+    assert report["start_ns"] == want["start_ns"] and report["end_ns"] == want["end_ns"]
+    assert report["start_utc"] == utc_text(want["start_ns"])[0]
+    assert report["end_utc"] == utc_text(want["end_ns"])[0]
+    assert report["messages"] == want["messages"]
+
+
+def text_fields(text: str) -> dict[str, str]:
+    """The ``Key: value`` lines of the text report's head."""
+    out = {}
+    for line in text.split("\n\n")[0].splitlines():
+        key, sep, value = line.partition(":")
+        if sep and not line.startswith(" "):
+            out[key] = value.strip()
+    return out
+
+
+def check_container_text(text: str, want: dict) -> None:
+    head = text_fields(text)
+    profile = want["profile"] or "none"
+    assert head["Storage"] == f"MCAP, profile {profile}, library {want['library']}"
+    (kind,) = want["chunk_compression"]
+    assert head["Chunks"].startswith(f"{want['chunks']} ({kind}): ")
+    assert head["Chunks"].endswith(f"ratio {want['compression_ratio']:.2f}")
+    assert head["Metadata"] == ", ".join(want["metadata"])
+    for key in ("start", "end"):
+        iso, epoch = utc_text(want[f"{key}_ns"])
+        assert head[key.title()] == f"{iso[:10]} {iso[11:-1]} UTC ({epoch})"
+    d = want["end_ns"] - want["start_ns"]
+    assert head["Duration"] == f"{d // 10**9}.{d % 10**9:09d} s"
+    assert head["Messages"] == str(want["messages"])
+
+
+def test_container_facts_as_ros2_bag_info(sim_run, chunked_run, capsys):
+    for path in (sim_run, chunked_run):
+        want = container(path)
+        check_container(run_json(capsys, str(path)), want)
+        capsys.readouterr()
+        assert cli.main(["inspect", str(path)]) == 0
+        check_container_text(capsys.readouterr().out, want)
+    many = container(chunked_run)
+    assert many["chunks"] > 4 and many["metadata"] == ["run", "scenario", "versions"]
+    assert container(sim_run)["chunks"] == 1
+
+
 # --------------------------------------------------------------------------- damaged files
 
 
@@ -296,13 +395,16 @@ def cut(src: Path, dest: Path, fraction: float) -> Path:
     return dest
 
 
-def intact_counts(path: Path) -> Counter[str]:
-    """Messages per topic before the first damage, by the mcap library's stream reader."""
+def intact_counts(path: Path, chunks: list | None = None) -> Counter[str]:
+    """Messages per topic before the first damage, by the mcap library's stream reader;
+    the intact Chunk records are appended to ``chunks``."""
     counts: Counter[str] = Counter()
     channels: dict[int, str] = {}
     with open(path, "rb") as f:
         try:
             for record in StreamReader(f, emit_chunks=True).records:
+                if isinstance(record, Chunk) and chunks is not None:
+                    chunks.append(record)
                 inner = (
                     breakup_chunk(record, validate_crc=True)
                     if isinstance(record, Chunk)
@@ -330,10 +432,21 @@ def test_truncated_file_is_read_as_far_as_intact(chunked_run, tmp_path, capsys, 
     assert f["truncated"] is True
     assert any("stopped reading" in w for w in f["warnings"]), f["warnings"]
     assert any("footer" in r.getMessage() for r in caplog.records)  # and logged to stderr
-    want = intact_counts(short)
+    chunks: list[Chunk] = []
+    want = intact_counts(short, chunks)
     assert 0 < sum(want.values()) < expected(chunked_run)["messages"]
     assert {t: v["count"] for t, v in report["topics"].items()} == dict(want)
     assert report["file"]["compression"] == ["zstd"]
+    # the container facts of the intact part: chunks, their bytes, header, metadata
+    assert 0 < f["chunks"] == len(chunks) < container(chunked_run)["chunks"]
+    assert f["compressed_bytes"] == sum(len(c.data) for c in chunks)
+    assert f["uncompressed_bytes"] == sum(c.uncompressed_size for c in chunks)
+    whole = container(chunked_run)
+    assert (f["profile"], f["library"], f["metadata"]) == (
+        whole["profile"],
+        whole["library"],
+        whole["metadata"],
+    )
     assert all(v["encoding"] == "protobuf" for v in report["topics"].values())
     assert report["ticks_done"] is None and report["stop_reason"] is None
     for name, lp in report["loops"].items():  # the loop numbers cover what was read
@@ -424,6 +537,7 @@ def test_bus_run_with_drops_and_delays(tmp_path, capsys):
     report = run_json(capsys, str(rec))
     want = expected(rec)
     check_against_oracle(report, want)
+    check_container(report, container(rec))
     assert report["kind"] == "bus" and report["stop_reason"] == "completed"
     assert sum(lp["dropped"] + lp["delayed"] for lp in want["loops"].values()) > 0
     assert any(t.endswith("/node/scheduler") for t in report["topics"])

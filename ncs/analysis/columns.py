@@ -14,13 +14,16 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from itertools import chain
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from schemas import scenario as sc
 from schemas.errors import ProtocolError
 from schemas.messages import ReplyKind, decode_proto
+
+if TYPE_CHECKING:
+    from ncs.recording.reader import FileInfo
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +142,7 @@ class RunData:
     truncated: bool
     warnings: list[str]
     compression: list[str]
+    file_info: FileInfo  # header, chunks, compression, metadata names of the container
     metadata: dict[str, dict[str, str]]
     run_id: str | None
     prefix: str | None  # the common start of the run's topics: "" (stable), "ncs/<run>" (old)

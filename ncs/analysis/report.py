@@ -15,8 +15,18 @@ key                                meaning
 =================================  ==========================================================
 ``format``                         ``"ncs-inspect/1"``
 ``file``                           ``{"path", "size_bytes", "compression": [str],
-                                   "truncated": bool, "warnings": [str]}``; compression is
-                                   the set of chunk compressions (``"zstd"``, ``""`` = none)
+                                   "truncated": bool, "warnings": [str], "profile",
+                                   "library", "chunks", "chunk_compression": {str: n},
+                                   "compressed_bytes", "uncompressed_bytes",
+                                   "compression_ratio", "metadata": [str],
+                                   "attachments"}``; compression is the set of chunk
+                                   compressions (``"zstd"``, ``""`` = none),
+                                   chunk_compression the chunks of each; profile and
+                                   library are the MCAP header's (``null`` if unreadable);
+                                   the bytes are the chunks' records as stored and
+                                   decompressed, ratio = uncompressed / compressed
+                                   (``null`` without chunks); metadata the names of the
+                                   metadata records in file order
 ``run_id``, ``kind``, ``mode``     metadata record ``run`` (kind: ``bus`` | ``in-process``;
                                    mode: ``lockstep`` | ``realtime``), else the RunStart
 ``scenario``                       path of the scenario file the run was started with
@@ -25,6 +35,8 @@ key                                meaning
 ``ticks_planned``                  ticks the run was asked for (metadata ``run.ticks``)
 ``ticks_done``, ``stop_reason``    from the ``RunStop`` message (``null`` if none recorded)
 ``start_ns``, ``end_ns``           first and last MCAP ``log_time`` of any message
+``start_utc``, ``end_utc``         the same as ISO 8601 UTC date-times to the ns
+                                   (``"2026-12-16T10:52:31.123456789Z"``)
 ``wall_duration_s``                ``(end_ns - start_ns) / 1e9``
 ``messages``                       number of messages read
 ``invalid_messages``               messages the recorder kept raw on ``<key>/_invalid``
@@ -87,6 +99,7 @@ from __future__ import annotations
 import math
 import os
 from collections import Counter
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -114,6 +127,14 @@ def _diverged_at(ev: Any, mine: np.ndarray) -> int | None:
     tick whose step produced it."""
     sel = mine & (ev.kind == ChannelEventKind.DIVERGED)
     return int(ev.t[sel].min()) + 1 if sel.any() else None
+
+
+def utc(ns: int | None) -> str | None:
+    """``ns`` since the epoch as ISO 8601 UTC to the nanosecond, ``None`` for ``None``."""
+    if ns is None:
+        return None
+    s, frac = divmod(ns, 1_000_000_000)
+    return datetime.fromtimestamp(s, UTC).strftime("%Y-%m-%dT%H:%M:%S") + f".{frac:09d}Z"
 
 
 def _finite(x: float) -> float | None:
@@ -182,7 +203,7 @@ def summarize(
 ) -> dict[str, Any]:
     """The JSON report of a recording (shape in the module docstring)."""
     meta = run.metadata.get("run", {})
-    rs, stop = run.run_start, run.run_stop
+    rs, stop, info = run.run_start, run.run_stop, run.file_info
 
     def meta_int(key: str, fallback: int | None) -> int | None:
         try:
@@ -219,6 +240,15 @@ def summarize(
             "compression": run.compression,
             "truncated": run.truncated,
             "warnings": list(run.warnings),
+            "profile": info.profile,
+            "library": info.library,
+            "chunks": info.chunks,
+            "chunk_compression": dict(sorted(info.compression.items())),
+            "compressed_bytes": info.compressed_bytes,
+            "uncompressed_bytes": info.uncompressed_bytes,
+            "compression_ratio": info.compression_ratio,
+            "metadata": list(info.metadata_names),
+            "attachments": info.attachments,
         },
         "run_id": run.run_id,
         "kind": meta.get("kind"),
@@ -232,6 +262,8 @@ def summarize(
         "stop_reason": stop.reason if stop is not None else None,
         "start_ns": run.start_ns,
         "end_ns": run.end_ns,
+        "start_utc": utc(run.start_ns),
+        "end_utc": utc(run.end_ns),
         "wall_duration_s": duration_s,
         "messages": run.messages,
         "invalid_messages": sum(

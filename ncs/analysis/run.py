@@ -37,39 +37,6 @@ ALL_KINDS = frozenset({"tick", "reply", "state", "channel_event", "run_start", "
 """Message kinds :func:`read_run` decodes by default (measurements and Apply are counted)."""
 
 
-def _file_layout(path: str, summary_ok: bool) -> tuple[list[str], dict[str, str]]:
-    """Chunk compressions and topic -> message encoding, from the summary or by streaming."""
-    from mcap.reader import SeekingReader
-    from mcap.records import Channel, Chunk
-    from mcap.stream_reader import StreamReader, breakup_chunk
-
-    compression: set[str] = set()
-    encoding: dict[str, str] = {}
-    with open(path, "rb") as f:
-        if summary_ok:
-            try:
-                summary = SeekingReader(f).get_summary()
-            except Exception:  # the Recording already warned about the summary
-                summary = None
-            if summary is not None and summary.chunk_indexes:
-                compression = {ci.compression for ci in summary.chunk_indexes}
-                encoding = {ch.topic: ch.message_encoding for ch in summary.channels.values()}
-                return sorted(compression), encoding
-            f.seek(0)
-        try:  # the recording's warnings already say where and why this stops
-            for record in StreamReader(f, emit_chunks=True, validate_crcs=False).records:
-                if isinstance(record, Chunk):
-                    compression.add(record.compression)
-                    for inner in breakup_chunk(record):
-                        if isinstance(inner, Channel):
-                            encoding[inner.topic] = inner.message_encoding
-                elif isinstance(record, Channel):
-                    encoding[record.topic] = record.message_encoding
-        except Exception as exc:
-            log.debug("%s: layout scan stopped: %s", path, exc)
-    return sorted(compression), encoding
-
-
 def _classify(topic: str, schema: str) -> TopicData:
     try:
         _run, kind, name = keys.parse_topic(topic)
@@ -137,9 +104,9 @@ def read_run(
         if stop_warning is not None:
             warnings.append(stop_warning)
             truncated = True
-        compression, encodings = _file_layout(path, summary_ok=not rec.truncated)
+        info = rec.file_info()
         for td in topics.values():
-            td.encoding = encodings.get(td.topic, "")
+            td.encoding = info.encodings.get(td.topic, "")
         by_kind: dict[str, list[TopicData]] = {}
         for td in topics.values():
             if td.kind is not None:
@@ -205,7 +172,8 @@ def read_run(
         size_bytes=rec.size_bytes,
         truncated=truncated,
         warnings=warnings,
-        compression=compression,
+        compression=sorted(info.compression),
+        file_info=info,
         metadata=metadata,
         run_id=run_id,
         prefix=prefix,

@@ -25,6 +25,43 @@ def _pct(d: dict[str, float | None], unit: str) -> str:
     return f"p50 {d['p50']:.3g} / p95 {d['p95']:.3g} / max {d['max']:.3g} {unit}"
 
 
+def _storage(f: dict[str, Any]) -> str:
+    if f["library"] is None:
+        return "MCAP, header unreadable"
+    return f"MCAP, profile {f['profile'] or 'none'}, library {f['library'] or '-'}"
+
+
+def _chunks(f: dict[str, Any]) -> str:
+    if not f["chunks"]:
+        return "0" + (f", {f['attachments']} attachments" if f["attachments"] else "")
+    kinds = ", ".join(
+        f"{n} {c or 'uncompressed'}" if len(f["chunk_compression"]) > 1 else (c or "uncompressed")
+        for c, n in f["chunk_compression"].items()
+    )
+    out = (
+        f"{f['chunks']} ({kinds}): {_size(f['uncompressed_bytes'])} of records in "
+        f"{_size(f['compressed_bytes'])}, ratio {f['compression_ratio']:.2f}"
+    )
+    if f["attachments"]:
+        out += f"; {f['attachments']} attachments"
+    return out
+
+
+def _when(iso: str | None, ns: int | None) -> str:
+    """``2026-12-16 10:52:31.123456789 UTC (1797424351.123456789)``, as ros2 bag info does."""
+    if iso is None or ns is None:
+        return "-"
+    s, frac = divmod(ns, 1_000_000_000)
+    return f"{iso[:10]} {iso[11:-1]} UTC ({s}.{frac:09d})"
+
+
+def _duration(start_ns: int | None, end_ns: int | None) -> str:
+    if start_ns is None or end_ns is None:
+        return "-"
+    s, frac = divmod(end_ns - start_ns, 1_000_000_000)
+    return f"{s}.{frac:09d} s"
+
+
 def _recording_line(rec: dict[str, Any]) -> str:
     if rec["complete"] is None:
         return "no recorder's check (in-process, or an older file)"
@@ -50,7 +87,6 @@ def format_text(report: dict[str, Any]) -> str:
         )
     if lines:
         lines.append("")
-    comp = ", ".join(c or "none" for c in f["compression"]) or "-"
     done = report["ticks_done"]
     ticks = f"{report['ticks']}"
     if report["ticks_planned"] is not None:
@@ -63,9 +99,12 @@ def format_text(report: dict[str, Any]) -> str:
         ("File", f"{f['path']}"),
         (
             "Size",
-            f"{_size(f['size_bytes'])} ({f['size_bytes']} bytes), compression {comp}"
+            f"{_size(f['size_bytes'])} ({f['size_bytes']} bytes)"
             f"{', TRUNCATED' if f['truncated'] else ''}",
         ),
+        ("Storage", _storage(f)),
+        ("Chunks", _chunks(f)),
+        ("Metadata", ", ".join(f["metadata"]) or "none"),
         ("Run id", f"{report['run_id'] or '-'} ({report['kind'] or '?'})"),
         ("Scenario", f"{report['scenario'] or '-'} (seed {_g(report['seed'], 'd')})"),
         (
@@ -78,7 +117,9 @@ def format_text(report: dict[str, Any]) -> str:
             ),
         ),
         ("Ticks", ticks),
-        ("Wall duration", f"{report['wall_duration_s']:.3f} s"),
+        ("Start", _when(report["start_utc"], report["start_ns"])),
+        ("End", _when(report["end_utc"], report["end_ns"])),
+        ("Duration", _duration(report["start_ns"], report["end_ns"])),
         (
             "Messages",
             f"{report['messages']}"

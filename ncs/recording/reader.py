@@ -7,6 +7,15 @@ intact up to the damage is yielded, ``truncated`` is set and ``warnings`` says w
 stopped. A file that is not MCAP at all raises :class:`~schemas.errors.ProtocolError`.
 
 Time windows are half-open, ``start_ns <= log_time_ns < end_ns``.
+
+:meth:`Recording.file_info` says what ``ros2 bag info`` says of a file's container: the
+header's profile and library, chunks and their compression, metadata record names,
+attachments (from the summary, or from the intact records of a damaged file).
+
+This module is long because one reader serves three paths to the same file (indexed chunks
+parsed in place, the mcap library for other compressions, sequential reading of a damaged
+file), for messages, metadata and the container facts alike, and all of them share the one
+place that decides where a damaged file stops being readable.
 """
 
 from __future__ import annotations
@@ -17,6 +26,7 @@ import os
 import struct
 import zlib
 from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
 from operator import itemgetter
 from typing import IO, Any
 
@@ -25,8 +35,17 @@ import zstandard
 from mcap.exceptions import EndOfFile
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader, make_reader
-from mcap.records import Channel, Chunk, ChunkIndex, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    ChunkIndex,
+    Header,
+    Message,
+    Metadata,
+    Schema,
+)
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.summary import Summary
 
 from ncs.recording.writer import MAGIC
@@ -47,6 +66,31 @@ _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publis
 _MESSAGE_HEAD_SIZE = _MESSAGE_HEAD.size
 _OP_MESSAGE = int(Opcode.MESSAGE)
 _LOG_TIME = itemgetter(2)
+
+
+@dataclass(frozen=True, slots=True)
+class FileInfo:
+    """The container facts of an MCAP file (see :meth:`Recording.file_info`).
+
+    ``compression`` counts chunks per compression (``""`` = uncompressed);
+    ``compressed_bytes`` / ``uncompressed_bytes`` are the chunks' record bytes as stored and
+    as decompressed. ``profile`` and ``library`` are ``None`` when the header is unreadable.
+    """
+
+    profile: str | None = None
+    library: str | None = None
+    chunks: int = 0
+    compression: dict[str, int] = field(default_factory=dict)
+    compressed_bytes: int = 0
+    uncompressed_bytes: int = 0
+    metadata_names: tuple[str, ...] = ()  # in file order, each name once
+    attachments: int = 0
+    encodings: dict[str, str] = field(default_factory=dict)  # topic -> message encoding
+
+    @property
+    def compression_ratio(self) -> float | None:
+        """Uncompressed over compressed chunk bytes (``None`` without chunks)."""
+        return self.uncompressed_bytes / self.compressed_bytes if self.compressed_bytes else None
 
 
 class Recording:
@@ -121,6 +165,76 @@ class Recording:
                 if isinstance(record, Metadata):
                     out.setdefault(record.name, {}).update(record.metadata)
         return out
+
+    def file_info(self) -> FileInfo:
+        """Header, chunks, metadata names and attachments: from the summary when the file has
+        one, else from its records up to the first damage."""
+        with open(self.path, "rb") as f:
+            if self._summary is not None:
+                return self._info_from_summary(f, self._summary)
+            return self._info_from_records(f)
+
+    def _info_from_summary(self, f: IO[bytes], summary: Summary) -> FileInfo:
+        try:
+            header: Header | None = SeekingReader(f).get_header()
+        except Exception as e:  # noqa: BLE001 - the rest of the summary is still good
+            self._warn(f"{self.path}: header unreadable ({type(e).__name__}: {e})")
+            header = None
+        compression: dict[str, int] = {}
+        for ci in summary.chunk_indexes:
+            compression[ci.compression] = compression.get(ci.compression, 0) + 1
+        names = dict.fromkeys(mi.name for mi in summary.metadata_indexes)
+        return FileInfo(
+            profile=header.profile if header is not None else None,
+            library=header.library if header is not None else None,
+            chunks=len(summary.chunk_indexes),
+            compression=compression,
+            compressed_bytes=sum(ci.compressed_size for ci in summary.chunk_indexes),
+            uncompressed_bytes=sum(ci.uncompressed_size for ci in summary.chunk_indexes),
+            metadata_names=tuple(names),
+            attachments=len(summary.attachment_indexes),
+            encodings={ch.topic: ch.message_encoding for ch in summary.channels.values()},
+        )
+
+    def _info_from_records(self, f: IO[bytes]) -> FileInfo:
+        header: Header | None = None
+        compression: dict[str, int] = {}
+        chunks = compressed = uncompressed = attachments = 0
+        names: dict[str, None] = {}
+        encodings: dict[str, str] = {}
+        for record in self._stream_records(f, emit_chunks=True):
+            if isinstance(record, Chunk):
+                chunks += 1
+                compression[record.compression] = compression.get(record.compression, 0) + 1
+                compressed += len(record.data)
+                uncompressed += record.uncompressed_size
+                try:
+                    inner = breakup_chunk(record, validate_crc=False)
+                except Exception as e:  # noqa: BLE001 - its channels are then unknown
+                    log.debug("%s: chunk not unpacked: %s", self.path, e)
+                    inner = []
+                for r in inner:
+                    if isinstance(r, Channel):
+                        encodings[r.topic] = r.message_encoding
+            elif isinstance(record, Channel):
+                encodings[record.topic] = record.message_encoding
+            elif isinstance(record, Metadata):
+                names[record.name] = None
+            elif isinstance(record, Attachment):
+                attachments += 1
+            elif isinstance(record, Header):
+                header = record
+        return FileInfo(
+            profile=header.profile if header is not None else None,
+            library=header.library if header is not None else None,
+            chunks=chunks,
+            compression=compression,
+            compressed_bytes=compressed,
+            uncompressed_bytes=uncompressed,
+            metadata_names=tuple(names),
+            attachments=attachments,
+            encodings=encodings,
+        )
 
     def summary_counts(self) -> dict[str, int]:
         """Messages per topic: from the summary statistics if present, else by reading."""
@@ -411,4 +525,4 @@ def open_recording(path: str | os.PathLike[str]) -> Recording:
     return Recording(path)
 
 
-__all__ = ["RecordedMessage", "Recording", "open_recording"]
+__all__ = ["FileInfo", "RecordedMessage", "Recording", "open_recording"]
