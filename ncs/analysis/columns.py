@@ -367,11 +367,17 @@ def _empty_replies() -> ReplyColumns:
 
 
 BLOCK_START_PROBLEM = "OCP-1"
-"""The problem a block starts with (Algorithms 1 and 2 solve OCP-1 at every block start)."""
+"""The problem a block starts with (Algorithms 1 and 2 solve OCP-1 at every block start; when
+it is infeasible and no tail is left, its soft twin ``OCP-1-soft``)."""
+
+
+def _starts_block(problem: str) -> bool:
+    return problem == BLOCK_START_PROBLEM or problem.startswith(BLOCK_START_PROBLEM + "-")
 
 
 def block_starts(replies: ReplyColumns) -> np.ndarray:
-    """Ticks at which a loop's block started: its SEQUENCE replies of problem OCP-1."""
+    """Ticks at which a loop's block started: its SEQUENCE replies of problem OCP-1 (or of
+    its soft twin)."""
     return np.array(
         sorted(
             {
@@ -379,7 +385,7 @@ def block_starts(replies: ReplyColumns) -> np.ndarray:
                 for t, k, p in zip(
                     replies.t.tolist(), replies.kind.tolist(), replies.problem, strict=True
                 )
-                if k == ReplyKind.SEQUENCE and p == BLOCK_START_PROBLEM
+                if k == ReplyKind.SEQUENCE and _starts_block(p)
             }
         ),
         dtype=np.int64,
