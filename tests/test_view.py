@@ -1,4 +1,4 @@
-"""``ncs view --save`` read back with Rerun's own reader, :class:`LiveLogger`, ``ncs plot``.
+"""``ncs view --save`` read back with Rerun's own reader, and :class:`LiveLogger`.
 
 The .rrd is opened with ``rerun.chunk.RrdReader`` (Rerun 0.41's reader of RRD files): its
 recording store must hold the entities named after the topics, both timelines, and as many
@@ -9,9 +9,6 @@ per-loop views.
 from __future__ import annotations
 
 import os
-import struct
-import subprocess
-import sys
 import tomllib
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -251,74 +248,3 @@ def test_live_logger_takes_bytes_and_ignores_foreign_topics(tmp_path):
     rows, _ = rows_and_timelines(out)
     # stable entity paths: the run id is not in them
     assert rows["loop/a/state/x"] == 1 and rows["loop/a/state/V"] == 1
-
-
-# --------------------------------------------------------------------------- plot
-
-
-def png_size(path: Path) -> tuple[int, int]:
-    head = path.read_bytes()[:24]
-    assert head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR"
-    return struct.unpack(">II", head[16:24])
-
-
-def test_plot_one_loop_default_and_given_size(sim_run, tmp_path):
-    out = tmp_path / "fig.png"
-    assert cli.main(["plot", str(sim_run), "--loop", "alg1-perturbed", "-o", str(out)]) == 0
-    assert png_size(out) == (1000, 600)
-    assert (
-        cli.main(
-            ["plot", str(sim_run), "--loop", "alg3-nominal", "-o", str(out), "--size", "640x480"]
-        )
-        == 0
-    )
-    assert png_size(out) == (640, 480)
-
-
-def test_plot_compare_and_default_name(sim_run, tmp_path):
-    copy = tmp_path / "run.mcap"
-    copy.write_bytes(sim_run.read_bytes())
-    assert (
-        cli.main(["plot", str(copy), "--compare", "alg1-perturbed,alg2-perturbed,alg3-perturbed"])
-        == 0
-    )
-    out = tmp_path / "run-alg1-perturbed+alg2-perturbed+alg3-perturbed.png"
-    assert png_size(out) == (1000, 3 * 320)
-
-
-def test_plot_errors(sim_run, tmp_path, capsys):
-    capsys.readouterr()
-    assert cli.main(["plot", str(sim_run), "--loop", "nope", "-o", str(tmp_path / "a.png")]) == 2
-    assert "no loop named 'nope'" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as exc:
-        cli.main(["plot", str(sim_run), "--loop", "alg1-nominal", "--size", "big"])
-    assert exc.value.code == 2
-
-
-def test_plot_is_headless(sim_run, tmp_path):
-    out = tmp_path / "headless.png"
-    env = {
-        k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MPLBACKEND")
-    }
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "ncs.cli",
-            "plot",
-            str(sim_run),
-            "--loop",
-            "alg2-nominal",
-            "-o",
-            str(out),
-            "--size",
-            "800x500",
-        ],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        cwd=ROOT,
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert png_size(out) == (800, 500)

@@ -150,12 +150,13 @@ class RunData:
     run_start: Any | None  # protobuf RunStart
     run_stop: Any | None  # protobuf RunStop
     topics: dict[str, TopicData]
-    loops: dict[str, LoopData]  # in loop-index order
+    loops: dict[str, LoopData]  # in loop-index order (only those asked for)
     ticks: TickColumns
     events: EventColumns
     messages: int
     start_ns: int | None
     end_ns: int | None
+    loop_names: list[str] = field(default_factory=list)  # every loop of the recording
 
     def loop_name(self, index: int) -> str | None:
         for lp in self.loops.values():

@@ -138,7 +138,8 @@ def read_run(
         specs = {lp.name: lp for lp in scenario.loops} if scenario is not None else {}
         index_of = {name: i for i, name in enumerate(names)}
         loop_data: dict[str, LoopData] = {}
-        for name in [*names, *sorted(set(loop_topics) - set(names))]:
+        all_names = [*names, *sorted(set(loop_topics) - set(names))]
+        for name in all_names:
             if loops is not None and name not in loops:
                 continue
             tk = loop_topics.get(name, {})
@@ -182,6 +183,7 @@ def read_run(
         run_stop=run_stop,
         topics=topics,
         loops=dict(sorted(loop_data.items(), key=lambda kv: (kv[1].index < 0, kv[1].index))),
+        loop_names=all_names,
         ticks=ticks,
         events=events,
         messages=n,

@@ -1,4 +1,4 @@
-"""``ncs plot RUN.mcap --loop NAME``: a static figure of a loop (``--compare`` several)."""
+"""``ncs plot RUN.mcap --loop NAME``: a paper figure of a loop (``--compare`` several)."""
 
 from __future__ import annotations
 
@@ -6,48 +6,69 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from ncs.viz.figures import (
-    COMPARE_PANEL_HEIGHT_PX,
-    DEFAULT_HEIGHT_PX,
-    DEFAULT_WIDTH_PX,
-    DPI,
-    plot_recording,
-)
+from ncs.commands.argtypes import tick_window
+from ncs.viz.figures import DPI, WIDTH_IN, plot_recording
 from schemas.errors import ConfigError
 
 
-def _size(text: str) -> tuple[int, int]:
-    w, sep, h = text.lower().partition("x")
+def _height(text: str) -> float:
     try:
-        size = int(w), int(h)
+        v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in pixels, got {text!r}") from None
-    if not sep or min(size) < 50 or max(size) > 20000:
-        raise argparse.ArgumentTypeError(f"size {text!r} must be WxH with 50 <= W, H <= 20000")
-    return size
+        raise argparse.ArgumentTypeError(f"expected a height in inches, got {text!r}") from None
+    if not 1.0 <= v <= 20.0:
+        raise argparse.ArgumentTypeError(f"height {v:g} in: expected 1 to 20 inches")
+    return v
+
+
+def _dpi(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected dots per inch, got {text!r}") from None
+    if not 50 <= v <= 1200:
+        raise argparse.ArgumentTypeError(f"dpi {v}: expected 50 to 1200")
+    return v
 
 
 def register(sub: Any) -> None:
-    p = sub.add_parser("plot", help="static figure of a loop's states (or several: --compare)")
+    sizes = ", ".join(f"{k} {v:g} in" for k, v in WIDTH_IN.items())
+    p = sub.add_parser(
+        "plot",
+        help="paper figure of a loop: states, inputs, V and its bound (--compare several)",
+        description="A figure of states x_i(t), inputs u_j(t) and V(x(t)) with the "
+        "contraction bound c V(x(t_b)) at each block end t_b + M (met, or violated: a "
+        "cross), block starts as dashed lines. Components are numbered from 0, as in the "
+        "CSV and the scenario's expressions.",
+    )
     p.add_argument("recording", type=Path, help="MCAP file written by ncs run or ncs simulate")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--loop", metavar="NAME", help="the loop to plot")
-    g.add_argument("--compare", metavar="A,B,...", help="several loops, one panel each")
+    g.add_argument("--compare", metavar="A,B,...", help="several loops side by side")
     p.add_argument(
         "-o",
         "--out",
         type=Path,
-        metavar="FIG.png",
-        help="output file, .png/.svg/.pdf (default: RUN-<loop>.png beside RUN)",
+        metavar="FIG",
+        help="output file; its extension picks the format: .png, .pdf, .svg, .eps "
+        "(default: RUN-<loop>.png beside RUN)",
     )
     p.add_argument(
         "--size",
-        type=_size,
-        metavar="WxH",
-        help=f"figure size in pixels (default {DEFAULT_WIDTH_PX}x{DEFAULT_HEIGHT_PX};"
-        f" {DEFAULT_WIDTH_PX}x{COMPARE_PANEL_HEIGHT_PX} per loop with --compare)",
+        choices=sorted(WIDTH_IN),
+        help=f"printed width ({sizes}; default column, page with --compare); fonts are "
+        "8 and 7 pt at that size",
     )
-    p.add_argument("--dpi", type=int, default=DPI, help=f"dots per inch (default {DPI})")
+    p.add_argument(
+        "--height", type=_height, metavar="IN", help="figure height in inches (default: by size)"
+    )
+    p.add_argument(
+        "--window",
+        type=tick_window,
+        metavar="A:B",
+        help="show ticks A <= t < B (A: or :B leave an end open)",
+    )
+    p.add_argument("--dpi", type=_dpi, default=DPI, help=f"PNG resolution (default {DPI})")
     p.set_defaults(func=cmd_plot)
 
 
@@ -55,7 +76,16 @@ def cmd_plot(args: argparse.Namespace) -> int:
     loops = [args.loop] if args.loop else [n.strip() for n in args.compare.split(",") if n.strip()]
     if not loops:
         raise ConfigError("--compare: name at least one loop")
+    size = args.size or ("page" if len(loops) > 1 else "column")
     out = args.out or args.recording.with_name(f"{args.recording.stem}-{'+'.join(loops)}.png")
-    written = plot_recording(args.recording, loops, out, size_px=args.size, dpi=args.dpi)
+    written = plot_recording(
+        args.recording,
+        loops,
+        out,
+        size=size,
+        height_in=args.height,
+        window=args.window,
+        dpi=args.dpi,
+    )
     print(f"wrote {written}")
     return 0
