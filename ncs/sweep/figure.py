@@ -1,16 +1,54 @@
-"""The summary figure of a sweep: cost and late deviation against the period."""
+"""The summary figure of a sweep: cost and late deviation against the period.
+
+The period (or sequence length) axis has a tick at each integer swept and no others; the
+log axes are labelled in plain numbers (``20``, ``0.01``, ``1e-05``, never ``6x10^0``),
+with minor ticks labelled where the axis spans few decades (:func:`minor_leads`).
+"""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from ncs.sweep.report import best_per_length
 from ncs.sweep.runner import PointResult
 
 
-def plot_png(path: str | Path, results: Sequence[PointResult], *, mode: str, title: str) -> None:
-    """Summary figure: cost and late deviation against the period (Agg, no display)."""
+def plain(v: float) -> str:
+    """A tick label as a plain number: ``20``, ``0.01``, ``1e-05`` (never mathtext)."""
+    return f"{v:g}"
+
+
+def minor_leads(decades: float) -> frozenset[int]:
+    """Which minor ticks ``k x 10^e`` a log axis spanning ``decades`` labels: every one below
+    one decade, 2 and 5 below three, none beyond (the majors are enough)."""
+    if decades < 1.0:
+        return frozenset(range(2, 10))
+    if decades < 3.0:
+        return frozenset({2, 5})
+    return frozenset()
+
+
+def plain_log_axis(axis: Any) -> None:
+    """Label a log ``axis`` with plain numbers, its minor ticks as :func:`minor_leads` says
+    (decided when drawn, from the axis' limits)."""
+    from matplotlib.ticker import FuncFormatter
+
+    def minor(v: float, _pos: int | None) -> str:
+        lo, hi = sorted(axis.get_view_interval())
+        if lo <= 0 or v <= 0:
+            return ""
+        lead = round(v / 10 ** math.floor(math.log10(v) + 1e-9))
+        return plain(v) if lead in minor_leads(math.log10(hi / lo)) else ""
+
+    axis.set_major_formatter(FuncFormatter(lambda v, _pos: plain(v)))
+    axis.set_minor_formatter(FuncFormatter(minor))
+
+
+def sweep_figure(results: Sequence[PointResult], *, mode: str, title: str) -> Any:
+    """The summary Figure (Agg canvas): cost and late deviation against the period."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -45,8 +83,22 @@ def plot_png(path: str | Path, results: Sequence[PointResult], *, mode: str, tit
         ax_c.set_title(title)
     for ax in (ax_c, ax_x):
         ax.set_yscale("log")
+        plain_log_axis(ax.yaxis)
         ax.grid(True, which="both", alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize="small")
+    periods = sorted({r.point.period for r in results})
+    if periods:
+        from matplotlib.ticker import FixedLocator, MaxNLocator
+
+        ax_x.xaxis.set_major_locator(
+            FixedLocator(periods) if len(periods) <= 16 else MaxNLocator(integer=True)
+        )
+        ax_x.xaxis.set_major_formatter(lambda v, _pos: f"{v:.0f}")
     ax_x.set_xlabel("period (ticks)" if mode == "period" else "sequence length (ticks)")
-    fig.savefig(str(path), dpi=110)
+    return fig
+
+
+def plot_png(path: str | Path, results: Sequence[PointResult], *, mode: str, title: str) -> None:
+    """Write the summary figure to ``path`` (PNG, Agg, no display)."""
+    sweep_figure(results, mode=mode, title=title).savefig(str(path), dpi=110)
