@@ -19,6 +19,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import pytest
+from blockutil import read_blocks
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -233,6 +234,28 @@ def test_json_matches_raw_messages(sim_run, capsys):
     lp = report["loops"]["alg3-nominal"]
     assert (lp["algorithm"], lp["M"], lp["N"], lp["c"]) == (3, 6, 6, 0.9)
     assert lp["window"] == {"start_tick": 6, "end_tick": None}
+
+
+def test_contraction_counts_match_an_independent_reading(sim_run, capsys):
+    report = run_json(capsys, str(sim_run))
+    broken = 0
+    for name, lp in report["loops"].items():
+        want = read_blocks(sim_run, name)
+        if want.algorithm == 3:
+            assert lp["contraction"] is None
+            continue
+        checks = want.checks()
+        assert lp["contraction"] == {"checked": len(checks), "met": sum(c[4] for c in checks)}
+        assert len(checks) == len(want.starts) - 1  # all but the last block end in the run
+        broken += len(checks) - lp["contraction"]["met"]
+    assert broken > 0  # drops, delays and the perturbation break the promise somewhere
+    capsys.readouterr()
+    assert cli.main(["inspect", str(sim_run)]) == 0
+    c = report["loops"]["alg2-perturbed"]["contraction"]
+    assert (
+        f"contraction  V(x(t_b+M)) <= c V(x(t_b)) met at {c['met']} of {c['checked']} block ends"
+        in capsys.readouterr().out
+    )
 
 
 def test_window_limits_max_abs_x(sim_run, capsys):

@@ -86,6 +86,10 @@ key                                meaning
                                    every recorded tick
 ``.cost_in_window``                the same sum over the window
 ``.final_tick``, ``.final_v``      tick and V(x) of the loop's last PlantState
+``.contraction``                   Algorithms 1 and 2: ``{"checked", "met"}``, blocks whose
+                                   bound ``V(x(t_b + M)) <= c V(x(t_b))`` was checked (start
+                                   and end recorded) and met (:mod:`ncs.analysis.contraction`),
+                                   over the whole run; ``null`` for Algorithm 3 or no scenario
 ``.deadline_misses``               ChannelEvent ``DEADLINE_MISS`` of the loop (real time)
 ``.lateness_ms``                   ``{"p50", "p95", "max"}`` of ``lateness_ns`` over the
                                    loop's DEADLINE_MISS events that measured a lateness
@@ -104,7 +108,8 @@ from typing import Any
 
 import numpy as np
 
-from ncs.analysis.columns import LoopData, RunData
+from ncs.analysis.columns import LoopData, RunData, block_starts
+from ncs.analysis.contraction import block_checks
 from ncs.analysis.counts import loop_counts
 from ncs.analysis.run import read_run
 from schemas.messages import ChannelEventKind, ReplyKind
@@ -139,6 +144,14 @@ def utc(ns: int | None) -> str | None:
 
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
+
+
+def _contraction(lp: LoopData) -> dict[str, int] | None:
+    spec = lp.spec
+    if spec is None or spec.algorithm not in (1, 2):
+        return None
+    ck = block_checks(lp.states, block_starts(lp.replies), M=spec.M, c=spec.c)
+    return {"checked": len(ck), "met": int(ck.met.sum())}
 
 
 def loop_summary(
@@ -193,6 +206,7 @@ def loop_summary(
         "cost_in_window": float(st.v[in_window].sum()),
         "final_tick": int(st.t[last]) if last is not None else None,
         "final_v": _finite(st.v[last]) if last is not None else None,
+        "contraction": _contraction(lp),
         "deadline_misses": int(miss.sum()),
         "lateness_ms": percentiles(late / 1e6),
     }

@@ -171,6 +171,12 @@ def format_text(report: dict[str, Any]) -> str:
             f"  cost         sum V(x(t)) = {lp['cost']:.6g} ({lp['cost_in_window']:.6g} over "
             f"the window); final V = {_g(lp['final_v'])} at t = {_g(lp['final_tick'], 'd')}",
         ]
+        ck = lp.get("contraction")
+        if ck is not None:
+            lines.append(
+                f"  contraction  V(x(t_b+M)) <= c V(x(t_b)) met at {ck['met']} of "
+                f"{ck['checked']} block ends"
+            )
         if lp["diverged_at"] is not None:
             lines.append(f"  DIVERGED     the state is not finite from t = {lp['diverged_at']} on")
         if realtime or lp["deadline_misses"]:
