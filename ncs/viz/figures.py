@@ -201,7 +201,9 @@ def _block_lines(
     style = {"color": BLOCK_COLOR, "linewidth": 0.5, "linestyle": (0, (2, 2))}
     if not dens.block_lines(n, span):
         label = f"block starts $t_b$: {n}, too dense to draw"
-        return [], [Entry(Line2D([], [], linestyle="none"), label, "block starts: not drawn")]
+        return [], [
+            Entry(Line2D([], [], linestyle="none"), label, "block starts $t_b$: too dense to draw")
+        ]
     for ax in axes:
         for t in view.starts.tolist():
             ax.axvline(t, zorder=0, gid="block_start", **style)
