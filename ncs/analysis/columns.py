@@ -14,13 +14,16 @@ from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from itertools import chain
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from schemas import scenario as sc
 from schemas.errors import ProtocolError
 from schemas.messages import ReplyKind, decode_proto
+
+if TYPE_CHECKING:
+    from ncs.recording.reader import FileInfo
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +142,7 @@ class RunData:
     truncated: bool
     warnings: list[str]
     compression: list[str]
+    file_info: FileInfo  # header, chunks, compression, metadata names of the container
     metadata: dict[str, dict[str, str]]
     run_id: str | None
     prefix: str | None  # the common start of the run's topics: "" (stable), "ncs/<run>" (old)
@@ -146,12 +150,13 @@ class RunData:
     run_start: Any | None  # protobuf RunStart
     run_stop: Any | None  # protobuf RunStop
     topics: dict[str, TopicData]
-    loops: dict[str, LoopData]  # in loop-index order
+    loops: dict[str, LoopData]  # in loop-index order (only those asked for)
     ticks: TickColumns
     events: EventColumns
     messages: int
     start_ns: int | None
     end_ns: int | None
+    loop_names: list[str] = field(default_factory=list)  # every loop of the recording
 
     def loop_name(self, index: int) -> str | None:
         for lp in self.loops.values():
@@ -363,11 +368,17 @@ def _empty_replies() -> ReplyColumns:
 
 
 BLOCK_START_PROBLEM = "OCP-1"
-"""The problem a block starts with (Algorithms 1 and 2 solve OCP-1 at every block start)."""
+"""The problem a block starts with (Algorithms 1 and 2 solve OCP-1 at every block start; when
+it is infeasible and no tail is left, its soft twin ``OCP-1-soft``)."""
+
+
+def _starts_block(problem: str) -> bool:
+    return problem == BLOCK_START_PROBLEM or problem.startswith(BLOCK_START_PROBLEM + "-")
 
 
 def block_starts(replies: ReplyColumns) -> np.ndarray:
-    """Ticks at which a loop's block started: its SEQUENCE replies of problem OCP-1."""
+    """Ticks at which a loop's block started: its SEQUENCE replies of problem OCP-1 (or of
+    its soft twin)."""
     return np.array(
         sorted(
             {
@@ -375,7 +386,7 @@ def block_starts(replies: ReplyColumns) -> np.ndarray:
                 for t, k, p in zip(
                     replies.t.tolist(), replies.kind.tolist(), replies.problem, strict=True
                 )
-                if k == ReplyKind.SEQUENCE and p == BLOCK_START_PROBLEM
+                if k == ReplyKind.SEQUENCE and _starts_block(p)
             }
         ),
         dtype=np.int64,

@@ -15,8 +15,18 @@ key                                meaning
 =================================  ==========================================================
 ``format``                         ``"ncs-inspect/1"``
 ``file``                           ``{"path", "size_bytes", "compression": [str],
-                                   "truncated": bool, "warnings": [str]}``; compression is
-                                   the set of chunk compressions (``"zstd"``, ``""`` = none)
+                                   "truncated": bool, "warnings": [str], "profile",
+                                   "library", "chunks", "chunk_compression": {str: n},
+                                   "compressed_bytes", "uncompressed_bytes",
+                                   "compression_ratio", "metadata": [str],
+                                   "attachments"}``; compression is the set of chunk
+                                   compressions (``"zstd"``, ``""`` = none),
+                                   chunk_compression the chunks of each; profile and
+                                   library are the MCAP header's (``null`` if unreadable);
+                                   the bytes are the chunks' records as stored and
+                                   decompressed, ratio = uncompressed / compressed
+                                   (``null`` without chunks); metadata the names of the
+                                   metadata records in file order
 ``run_id``, ``kind``, ``mode``     metadata record ``run`` (kind: ``bus`` | ``in-process``;
                                    mode: ``lockstep`` | ``realtime``), else the RunStart
 ``scenario``                       path of the scenario file the run was started with
@@ -25,6 +35,8 @@ key                                meaning
 ``ticks_planned``                  ticks the run was asked for (metadata ``run.ticks``)
 ``ticks_done``, ``stop_reason``    from the ``RunStop`` message (``null`` if none recorded)
 ``start_ns``, ``end_ns``           first and last MCAP ``log_time`` of any message
+``start_utc``, ``end_utc``         the same as ISO 8601 UTC date-times to the ns
+                                   (``"2026-12-16T10:52:31.123456789Z"``)
 ``wall_duration_s``                ``(end_ns - start_ns) / 1e9``
 ``messages``                       number of messages read
 ``invalid_messages``               messages the recorder kept raw on ``<key>/_invalid``
@@ -77,6 +89,10 @@ key                                meaning
                                    every recorded tick
 ``.cost_in_window``                the same sum over the window
 ``.final_tick``, ``.final_v``      tick and V(x) of the loop's last PlantState
+``.contraction``                   Algorithms 1 and 2: ``{"checked", "met"}``, blocks whose
+                                   bound ``V(x(t_b + M)) <= c V(x(t_b))`` was checked (start
+                                   and end recorded) and met (:mod:`ncs.analysis.contraction`),
+                                   over the whole run; ``null`` for Algorithm 3 or no scenario
 ``.deadline_misses``               ChannelEvent ``DEADLINE_MISS`` of the loop (real time)
 ``.lateness_ms``                   ``{"p50", "p95", "max"}`` of ``lateness_ns`` over the
                                    loop's DEADLINE_MISS events that measured a lateness
@@ -90,11 +106,13 @@ from __future__ import annotations
 import math
 import os
 from collections import Counter
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 
-from ncs.analysis.columns import LoopData, RunData
+from ncs.analysis.columns import LoopData, RunData, block_starts
+from ncs.analysis.contraction import block_checks
 from ncs.analysis.counts import loop_counts
 from ncs.analysis.run import read_run
 from schemas.messages import ChannelEventKind, ReplyKind
@@ -119,8 +137,24 @@ def _diverged_at(ev: Any, mine: np.ndarray) -> int | None:
     return int(ev.t[sel].min()) + 1 if sel.any() else None
 
 
+def utc(ns: int | None) -> str | None:
+    """``ns`` since the epoch as ISO 8601 UTC to the nanosecond, ``None`` for ``None``."""
+    if ns is None:
+        return None
+    s, frac = divmod(ns, 1_000_000_000)
+    return datetime.fromtimestamp(s, UTC).strftime("%Y-%m-%dT%H:%M:%S") + f".{frac:09d}Z"
+
+
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
+
+
+def _contraction(lp: LoopData) -> dict[str, int] | None:
+    spec = lp.spec
+    if spec is None or spec.algorithm not in (1, 2):
+        return None
+    ck = block_checks(lp.states, block_starts(lp.replies), M=spec.M, c=spec.c)
+    return {"checked": len(ck), "met": int(ck.met.sum())}
 
 
 def loop_summary(
@@ -176,6 +210,7 @@ def loop_summary(
         "cost_in_window": float(st.v[in_window].sum()),
         "final_tick": int(st.t[last]) if last is not None else None,
         "final_v": _finite(st.v[last]) if last is not None else None,
+        "contraction": _contraction(lp),
         "deadline_misses": int(miss.sum()),
         "lateness_ms": percentiles(late / 1e6),
     }
@@ -186,7 +221,7 @@ def summarize(
 ) -> dict[str, Any]:
     """The JSON report of a recording (shape in the module docstring)."""
     meta = run.metadata.get("run", {})
-    rs, stop = run.run_start, run.run_stop
+    rs, stop, info = run.run_start, run.run_stop, run.file_info
 
     def meta_int(key: str, fallback: int | None) -> int | None:
         try:
@@ -223,6 +258,15 @@ def summarize(
             "compression": run.compression,
             "truncated": run.truncated,
             "warnings": list(run.warnings),
+            "profile": info.profile,
+            "library": info.library,
+            "chunks": info.chunks,
+            "chunk_compression": dict(sorted(info.compression.items())),
+            "compressed_bytes": info.compressed_bytes,
+            "uncompressed_bytes": info.uncompressed_bytes,
+            "compression_ratio": info.compression_ratio,
+            "metadata": list(info.metadata_names),
+            "attachments": info.attachments,
         },
         "run_id": run.run_id,
         "kind": meta.get("kind"),
@@ -236,6 +280,8 @@ def summarize(
         "stop_reason": stop.reason if stop is not None else None,
         "start_ns": run.start_ns,
         "end_ns": run.end_ns,
+        "start_utc": utc(run.start_ns),
+        "end_utc": utc(run.end_ns),
         "wall_duration_s": duration_s,
         "messages": run.messages,
         "invalid_messages": sum(
