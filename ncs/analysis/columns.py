@@ -81,6 +81,9 @@ class ReplyColumns:
     solve_time_ns: np.ndarray
     iterations: np.ndarray
     problem: list[str]
+    slack: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """``alpha * V_ref - V(x_h)`` of the solve (negative: contraction violated); 0 without
+    stats"""
 
     def __len__(self) -> int:
         return len(self.t)
@@ -285,6 +288,7 @@ def reply_columns(rows: Iterable[tuple[Any, int]]) -> ReplyColumns:
     time_ns: list[int] = []
     iters: list[int] = []
     problem: list[str] = []
+    slack: list[float] = []
     for p, log_ns in rows:
         t.append(p.t)
         ns.append(log_ns)
@@ -296,12 +300,14 @@ def reply_columns(rows: Iterable[tuple[Any, int]]) -> ReplyColumns:
             time_ns.append(s.solve_time_ns)
             iters.append(s.iterations)
             problem.append(s.problem)
+            slack.append(s.slack)
         else:
             has.append(False)
             status.append(0)
             time_ns.append(0)
             iters.append(0)
             problem.append("")
+            slack.append(0.0)
     T = len(t)
     cols = _sorted_by(
         _i64(t, T),
@@ -312,6 +318,7 @@ def reply_columns(rows: Iterable[tuple[Any, int]]) -> ReplyColumns:
         _i64(time_ns, T),
         _i64(iters, T),
         problem,
+        _f64(slack, T),
     )
     return ReplyColumns(*cols)
 
@@ -359,7 +366,7 @@ def _empty_states() -> StateColumns:
 
 def _empty_replies() -> ReplyColumns:
     z = np.zeros(0, np.int64)
-    return ReplyColumns(z, z, z, np.zeros(0, bool), z, z, z, [])
+    return ReplyColumns(z, z, z, np.zeros(0, bool), z, z, z, [], np.zeros(0))
 
 
 BLOCK_START_PROBLEM = "OCP-1"
