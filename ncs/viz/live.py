@@ -1,14 +1,15 @@
 """A run in Rerun while it goes on: :class:`LiveLogger`, fed message by message by the recorder.
 
 It logs the entities of :func:`ncs.viz.rerun.log_run`, with the same names and styles
-(:mod:`ncs.viz.style`), and only queues data on the Rerun stream (Rerun sends in a background
-thread), so it cannot change the loops' timing.
+(:mod:`ncs.viz.style`), the same fs-CLF checks (judged when the state at ``t_b + M``
+arrives) and the same summary table (refreshed at most every :data:`SUMMARY_EVERY_S` and at
+the end), and only queues data on the Rerun stream (Rerun sends in a background thread), so
+it cannot change the loops' timing.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import threading
 import time
 from collections.abc import Sequence
@@ -17,14 +18,20 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ncs.analysis.columns import BLOCK_START_PROBLEM
-from ncs.viz.rerun import blueprint
+from ncs.analysis.contraction import Check, event_words, fault_words, is_checked, mismatch_words
+from ncs.viz import summary as sm
+from ncs.viz.rerun import ViewPlan, blueprint, check_rows, event_text
 from ncs.viz.style import (
     _WARN_EVENTS,
+    NODE_KINDS,
+    PACKET_KINDS,
     TICK,
     WALL,
     Paths,
-    _event_styles,
     _series_styles,
+    input_state,
+    log10_v,
+    slot_state,
 )
 from schemas import keys
 from schemas import messages as m
@@ -36,7 +43,60 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
+SUMMARY_EVERY_S = 2.0
+"""How often (wall clock) the overview's table is refreshed while a run goes on."""
+KEEP_TICKS = 256
+"""How far back a loop's V, solves and events are kept for the checks still open."""
+
 # --------------------------------------------------------------------------- live logging
+
+
+class _Loop:
+    """What the live logger keeps of one loop for its checks and its row of the table."""
+
+    def __init__(self, name: str, spec: sc.LoopSpec | None) -> None:
+        self.spec = spec
+        self.tally = sm.LoopTally(name, spec)
+        self.v_at: dict[int, float] = {}
+        self.starts: set[int] = set()  # block starts not checked yet
+        self.faults: list[tuple[int, str]] = []
+        self.events: list[tuple[int, int]] = []
+
+    def prune(self, t: int) -> None:
+        old = t - KEEP_TICKS
+        if self.starts and min(self.starts) < old:
+            self.starts = {s for s in self.starts if s >= old}
+        oldest = min(self.starts, default=t) - 1
+        for k in [k for k in self.v_at if k < min(old, oldest)]:
+            del self.v_at[k]
+        self.faults = [f for f in self.faults if f[0] >= min(old, oldest)]
+        self.events = [e for e in self.events if e[0] >= min(old, oldest)]
+
+    def due(self) -> list[Check]:
+        """The checks whose block start and end states are both known now."""
+        spec = self.spec
+        if not is_checked(spec) or not self.starts:
+            return []
+        assert spec is not None
+        out = []
+        for t_b in sorted(self.starts):
+            t_end = t_b + spec.M
+            if t_b not in self.v_at or t_end not in self.v_at:
+                continue
+            self.starts.discard(t_b)
+            out.append(
+                Check(
+                    t_block=t_b,
+                    t_check=t_end,
+                    c=spec.c,
+                    v_block=self.v_at[t_b],
+                    v_end=self.v_at[t_end],
+                    faults=tuple(w for t, w in sorted(self.faults) if t_b <= t < t_end),
+                    events=event_words((t, k) for t, k in self.events if t_b <= t < t_end),
+                    mismatch=mismatch_words(spec),
+                )
+            )
+        return out
 
 
 class LiveLogger:
@@ -46,12 +106,12 @@ class LiveLogger:
     ``msg`` a ``schemas.messages`` dataclass (or :meth:`on_bytes` with the encoded bytes).
     It logs the entities of :func:`log_run`, with the same names, styles and timelines
     (``wall_time`` = ``log_time_ns`` if given, else now). The RunStart message (or
-    ``scenario_toml``) provides the loop names, ``c`` for the bound and the blueprint, which
-    is sent once with ``send_blueprint``. Unknown topics and message types are ignored.
-    Every call only queues data on the stream (Rerun batches and sends in the background),
-    so feeding it from the recorder's callback does not slow the loops down. Thread-safe:
-    calls from several Zenoh callback threads are serialised by an internal lock. Messages of
-    another run id than the first one seen are ignored.
+    ``scenario_toml``) provides the loop names, ``c`` and ``M`` for the checks and the
+    blueprint, which is sent once with ``send_blueprint``. Unknown topics and message types
+    are ignored. Every call only queues data on the stream (Rerun batches and sends in the
+    background), so feeding it from the recorder's callback does not slow the loops down.
+    Thread-safe: calls from several Zenoh callback threads are serialised by an internal
+    lock. Messages of another run id than the first one seen are ignored.
     """
 
     def __init__(
@@ -69,11 +129,13 @@ class LiveLogger:
         self._run_id: str | None = None
         self._names: list[str] = list(loops or [])
         self._seen: dict[int, str] = {}  # loop index -> name, from the loops' own topics
-        self._c: dict[str, float] = {}
+        self._scenario: sc.Scenario | None = None
+        self._loops: dict[str, _Loop] = {}
         self._styled: set[str] = set()
-        self._v_at: dict[str, dict[int, float]] = {}  # loop -> tick -> V, recent ticks
-        self._block: dict[str, tuple[int, float | None]] = {}  # loop -> (t_b, bound)
         self._blueprint_sent = False
+        self._summary_at = 0.0
+        self._ticks = 0
+        self._every_tick = True
         self.messages = 0
         if scenario_toml:
             self._use_scenario(scenario_toml)
@@ -84,11 +146,18 @@ class LiveLogger:
         try:
             scenario = sc.loads(text, source="<live run>")
         except NcsError as exc:
-            log.warning("live view: scenario not valid, no contraction bound: %s", exc)
+            log.warning("live view: scenario not valid, no contraction checks: %s", exc)
             return
-        self._c = {lp.name: lp.c for lp in scenario.loops}
+        self._scenario = scenario
+        for lp in scenario.loops:
+            self._loops[lp.name] = _Loop(lp.name, lp)
         if not self._names:
             self._names = [lp.name for lp in scenario.loops]
+
+    def _loop(self, name: str) -> _Loop:
+        if name not in self._loops:
+            self._loops[name] = _Loop(name, None)
+        return self._loops[name]
 
     def _paths_for(self, run_id: str | None) -> Paths | None:
         """The entity paths (stable: no run id in them) for messages of ``run_id``; None for
@@ -96,25 +165,21 @@ class LiveLogger:
         if self._paths is None:
             self._paths = Paths("")
             self._run_id = run_id
-            for entity, style in _event_styles(self._paths):
-                self.stream.log(entity, style, static=True)
         return self._paths if run_id == self._run_id else None
 
     def _maybe_blueprint(self) -> None:
         if self.send_blueprint and not self._blueprint_sent and self._paths and self._names:
-            self.stream.send_blueprint(blueprint(self._paths, self._names))
+            plan = ViewPlan.of_scenario(self._scenario, self._names)
+            self.stream.send_blueprint(blueprint(self._paths, plan))
             self._blueprint_sent = True
 
     def _style_loop(self, name: str, index: int, n: int, mu: int) -> None:
         if name in self._styled:
             return
         self._styled.add(name)
-        for entity, style in _series_styles(self._paths_for_loops(), name, index, n, mu):
-            self.stream.log(entity, style, static=True)
-
-    def _paths_for_loops(self) -> Paths:
         assert self._paths is not None
-        return self._paths
+        for entity, style in _series_styles(self._paths, name, index, n, mu):
+            self.stream.log(entity, style, static=True)
 
     def _name(self, index: int) -> str | None:
         if 0 <= index < len(self._names):
@@ -166,64 +231,108 @@ class LiveLogger:
             if msg.u:
                 rec.log(paths.u(name), rr.Scalars(msg.u))
             rec.log(paths.v(name), rr.Scalars(msg.v))
-            recent = self._v_at.setdefault(name, {})
-            recent[msg.t] = msg.v
-            for old in [t for t in recent if t < msg.t - 64]:
-                del recent[old]
-            self._log_bound(name, msg.t)
+            rec.log(paths.log_v(name), rr.Scalars(log10_v(msg.v)))
+            state = input_state(msg.source)
+            rec.log(
+                paths.lane(name, "input"),
+                rr.StateChange(state=state) if state else rr.StateChange.cleared(),
+            )
+            lp = self._loop(name)
+            lp.v_at[msg.t] = msg.v
+            lp.tally.add_state(msg.t, msg.v)
+            self._checks(paths, name, msg.t)
         elif isinstance(msg, m.ControllerReply):
             name = loop_name or self._name(msg.loop)
-            if name is None or msg.stats is None:
+            if name is None:
                 return
             self._time(msg.t, log_time_ns)
+            rec.log(paths.lane(name, "access"), rr.StateChange(state=slot_state(True, msg.kind)))
+            lp = self._loop(name)
+            lp.tally.sent += msg.kind == m.ReplyKind.SEQUENCE
+            if msg.stats is None:
+                return
             ms = msg.stats.solve_time_ns / 1e6
             rec.log(paths.solve_time(name), rr.Scalars(ms))
+            lp.tally.solves += 1
             if msg.stats.status != m.SolveStatus.OPTIMAL:
                 rec.log(paths.infeasible(name), rr.Scalars(ms))
+                lp.tally.not_optimal += 1
+            words = fault_words(msg.t, msg.stats.problem, msg.stats.status, msg.stats.slack)
+            if words:
+                lp.faults.append((msg.t, words))
             if msg.kind == m.ReplyKind.SEQUENCE and msg.stats.problem == BLOCK_START_PROBLEM:
-                self._block[name] = (msg.t, None)
-                self._log_bound(name, msg.t)
+                lp.starts.add(msg.t)
+            self._checks(paths, name, msg.t)
         elif isinstance(msg, m.Tick):
             self._time(msg.t, log_time_ns)
-            for i in msg.granted:
-                name = self._name(i)
-                if name is not None:
-                    rec.log(paths.grant(name), rr.Scalars(float(i)))
+            self._ticks += 1
+            for i, name in enumerate(self._names):
+                if i in msg.granted:
+                    self._loop(name).tally.granted += 1
+                else:
+                    self._every_tick = False
+                    rec.log(paths.lane(name, "access"), rr.StateChange.cleared())
         elif isinstance(msg, m.ChannelEvent):
             self._time(msg.t, log_time_ns)
-            rec.log(paths.event_kind(msg.kind), rr.Scalars(float(msg.loop)))
-            level = rr.TextLogLevel.WARN if msg.kind in _WARN_EVENTS else rr.TextLogLevel.INFO
             name = self._name(msg.loop)
-            rec.log(
-                paths.event,
-                rr.TextLog(
-                    f"{msg.kind.name}{f' [{name}]' if name else ''}: {msg.detail}", level=level
-                ),
-            )
+            level = rr.TextLogLevel.WARN if msg.kind in _WARN_EVENTS else rr.TextLogLevel.INFO
+            text = rr.TextLog(event_text(name, msg.kind, msg.detail, msg.t), level=level)
+            if name is None:
+                rec.log(paths.event, text)
+            else:
+                rec.log(paths.lane(name, "event"), text)
+                lp = self._loop(name)
+                lp.tally.add_event(msg.kind, msg.t)
+                lp.events.append((msg.t, int(msg.kind)))
+                for lane, kinds in (("packet", PACKET_KINDS), ("node", NODE_KINDS)):
+                    if msg.kind in kinds:
+                        rec.log(paths.lane(name, lane), rr.StateChange(state=kinds[msg.kind][0]))
+                        self.stream.set_time(TICK, sequence=msg.t + 1)
+                        rec.log(paths.lane(name, lane), rr.StateChange.cleared())
         elif isinstance(msg, m.RunStart):
             self._names = list(msg.loops) or self._names
             if msg.scenario_toml:
                 self._use_scenario(msg.scenario_toml)
             rec.send_recording_name(f"{msg.run_id} (live)")
+        elif isinstance(msg, m.RunStop):
+            self._summary(paths, final=True)
         self._maybe_blueprint()
+        if self._blueprint_sent and time.monotonic() - self._summary_at > SUMMARY_EVERY_S:
+            self._summary(paths)
 
-    def _log_bound(self, name: str, t: int) -> None:
-        """Log c * V(x(t_b)) at tick ``t`` once the block start's V is known."""
+    def _checks(self, paths: Paths, name: str, t: int) -> None:
+        """Log the checks of ``name`` that became due, at their ``t_b + M``."""
         import rerun as rr
 
-        block = self._block.get(name)
-        c = self._c.get(name)
-        if block is None or c is None or t < block[0]:
-            return
-        t_b, bound = block
-        if bound is None:
-            v_b = self._v_at.get(name, {}).get(t_b)
-            if v_b is None:
-                return  # the state of the block start comes later
-            bound = c * v_b
-            self._block[name] = (t_b, bound)
-            # a state that came before the reply: its bound is logged now
-        v_t = self._v_at.get(name, {})
-        if t in v_t and math.isfinite(bound):
+        lp = self._loop(name)
+        due = lp.due()
+        for c in due:
+            lp.tally.add_check(c)
+            self.stream.set_time(TICK, sequence=c.t_check)
+            for what, (ts, vals) in check_rows([c]).items():
+                if ts:
+                    self.stream.log(paths.fsclf(name, what), rr.Scalars(vals))
+            level = rr.TextLogLevel.INFO if c.held else rr.TextLogLevel.WARN
+            self.stream.log(
+                paths.fsclf(name, "check"), rr.TextLog(f"t={c.t_check} {c.reason}", level=level)
+            )
+        if due:
             self.stream.set_time(TICK, sequence=t)
-            self.stream.log(self._paths_for_loops().bound(name), rr.Scalars(bound))
+        lp.prune(t)
+
+    def _summary(self, paths: Paths, *, final: bool = False) -> None:
+        """The overview's table, from what has come so far (static: it replaces the last)."""
+        import rerun as rr
+
+        self._summary_at = time.monotonic()
+        tallies = [self._loop(n).tally for n in self._names]
+        text = sm.markdown(
+            tallies,
+            scenario=self._scenario,
+            all_ticks=self._every_tick and self._ticks > 0,
+            title=f"{self._run_id or 'live run'}: {self._ticks} ticks",
+            running=not final,
+        )
+        self.stream.log(
+            paths.summary, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True
+        )

@@ -5,22 +5,39 @@ Timelines: ``tick`` (sequence: the message's tick ``t``) and ``wall_time`` (time
 MCAP ``log_time``, when the recorder got the message; a live logger uses the time it is
 handed the message). Entity paths are the topics (key expressions) with a suffix::
 
-    ncs/<run>/loop/<loop>/state/x          Scalars, one series per state component x1..xn
-    ncs/<run>/loop/<loop>/state/u          Scalars, the applied input u1..um
-    ncs/<run>/loop/<loop>/state/V          Scalars, V(x(t)) = PlantState.v
-    ncs/<run>/loop/<loop>/state/V_bound    Scalars, alpha(V(x(t_b))) = c * V(x(t_b)) of the
-                                           current block; t_b = ticks of SEQUENCE replies
-                                           whose stats.problem is "OCP-1" (block starts)
-    ncs/<run>/loop/<loop>/reply/solve_time_ms   Scalars (points), stats.solve_time_ns / 1e6
-    ncs/<run>/loop/<loop>/reply/infeasible      Scalars (points) at solves not OPTIMAL
-    ncs/<run>/clock/tick/<loop>            Scalars = loop index at the ticks the loop
-                                           holds the slot (channel lane)
-    ncs/<run>/channel/event/<kind>         Scalars = loop index (-1: no loop) of each
-                                           ChannelEvent: idle_slot, drop, delay, ...
-    ncs/<run>/channel/event                TextLog of every ChannelEvent's detail
+    loop/<loop>/state/x            Scalars, one series per state component x1..xn
+    loop/<loop>/state/u            Scalars, the applied input u1..um
+    loop/<loop>/state/V            Scalars, V(x(t)) = PlantState.v (kept as recorded; no view
+                                   plots it, it is there to read and query)
+    loop/<loop>/state/log10_V      Scalars, log10 V(x(t)): what the plots show, so that one
+                                   transient does not flatten every other value (gaps where
+                                   V <= 0 or is not finite)
+    loop/<loop>/fsclf/bound        Scalars (points), log10 c*V(x(t_b)) at t_b + M: the target
+                                   of the block started at t_b (Algorithms 1 and 2)
+    loop/<loop>/fsclf/held         Scalars (points), log10 V(x(t_b + M)) of the blocks whose
+                                   promise held (ncs.analysis.contraction)
+    loop/<loop>/fsclf/not_held     the same, for the blocks whose promise did not hold
+    loop/<loop>/fsclf/check        TextLog at t_b + M: the comparison and the reason
+    loop/<loop>/reply/solve_time_ms     Scalars (points), stats.solve_time_ns / 1e6
+    loop/<loop>/reply/infeasible        Scalars (points) at solves not OPTIMAL
+    loop/<loop>/channel/access     StateChange per tick: the loop holds the slot and sent a
+                                   sequence / left the grant unused / (null) not granted
+    loop/<loop>/channel/input      StateChange per tick: where the applied input came from
+                                   (new sequence, buffer, underrun: zero or hold)
+    loop/<loop>/channel/packet     StateChange: dropped, delayed, stale sequence (one tick)
+    loop/<loop>/channel/node       StateChange: deadline miss, skipped measurement,
+                                   diverged, protocol error (one tick)
+    loop/<loop>/channel/event      TextLog of the loop's ChannelEvents
+    channel/event                  TextLog of the ChannelEvents that concern no loop
+    run/summary                    TextDocument (markdown, static): the run in one table
+
+Colours: loops and state components take the tab10 palette without its red and green,
+which mean "not held" / "infeasible" and "held" and nothing else.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -30,30 +47,21 @@ APPLICATION_ID = "ncs-cosim"
 TICK = "tick"
 WALL = "wall_time"
 
-_PALETTE = (  # matplotlib tab10
+_PALETTE = (  # matplotlib tab10 without red (214, 39, 40) and green (44, 160, 44)
     (31, 119, 180),
     (255, 127, 14),
-    (44, 160, 44),
-    (214, 39, 40),
     (148, 103, 189),
-    (140, 86, 75),
-    (227, 119, 194),
-    (127, 127, 127),
-    (188, 189, 34),
     (23, 190, 207),
+    (227, 119, 194),
+    (188, 189, 34),
+    (140, 86, 75),
+    (127, 127, 127),
 )
-_EVENT_STYLE: dict[m.ChannelEventKind, tuple[str, tuple[int, int, int], float]] = {
-    m.ChannelEventKind.IDLE_SLOT: ("square", (150, 150, 150), 4.0),
-    m.ChannelEventKind.DROP: ("cross", (214, 39, 40), 6.0),
-    m.ChannelEventKind.DELAY: ("up", (255, 127, 14), 6.0),
-    m.ChannelEventKind.UNUSED_GRANT: ("circle", (200, 200, 200), 2.5),
-    m.ChannelEventKind.BUFFER_UNDERRUN: ("diamond", (148, 103, 189), 5.0),
-    m.ChannelEventKind.DEADLINE_MISS: ("asterisk", (0, 0, 0), 6.0),
-    m.ChannelEventKind.PROTOCOL_ERROR: ("plus", (227, 119, 194), 6.0),
-    m.ChannelEventKind.STALE_SEQUENCE: ("down", (140, 86, 75), 5.0),
-    m.ChannelEventKind.SKIPPED_MEASUREMENT: ("left", (188, 189, 34), 5.0),
-    m.ChannelEventKind.DIVERGED: ("cross", (0, 0, 0), 9.0),
-}
+RED = (235, 45, 45)
+GREEN = (50, 200, 70)
+BOUND = (235, 235, 235)
+"""The fs-CLF target c*V(x(t_b)): white, a limit, not a series of its own."""
+
 _WARN_EVENTS = {
     m.ChannelEventKind.DROP,
     m.ChannelEventKind.DEADLINE_MISS,
@@ -67,6 +75,66 @@ def color(index: int) -> tuple[int, int, int]:
     return _PALETTE[index % len(_PALETTE)]
 
 
+def _rgba(rgb: tuple[int, int, int]) -> int:
+    return (rgb[0] << 24) | (rgb[1] << 16) | (rgb[2] << 8) | 0xFF
+
+
+# --------------------------------------------------------------------------- channel lanes
+
+SLOT_SENT = "sent"
+SLOT_UNUSED = "unused"
+SLOT_NO_REPLY = "no reply"
+_SLOT_STATES = (
+    (SLOT_SENT, "sent", (70, 130, 200)),
+    (SLOT_UNUSED, "unused", (90, 90, 90)),
+    (SLOT_NO_REPLY, "no reply", (200, 140, 40)),
+)
+_INPUT_STATES = {
+    m.InputSource.NEW_SEQUENCE: ("new", "new", (70, 130, 200)),
+    m.InputSource.BUFFER: ("buffer", "buffer", (60, 75, 95)),
+    m.InputSource.FALLBACK_ZERO: ("zero", "u = 0", (170, 90, 210)),
+    m.InputSource.FALLBACK_HOLD: ("hold", "hold u", (170, 90, 210)),
+}
+PACKET_KINDS = {
+    m.ChannelEventKind.DROP: ("dropped", "dropped", RED),
+    m.ChannelEventKind.DELAY: ("delayed", "delayed", (255, 150, 30)),
+    m.ChannelEventKind.STALE_SEQUENCE: ("stale", "stale", (150, 110, 90)),
+}
+NODE_KINDS = {
+    m.ChannelEventKind.DEADLINE_MISS: ("deadline", "deadline miss", (255, 150, 30)),
+    m.ChannelEventKind.SKIPPED_MEASUREMENT: ("skipped", "skipped x", (188, 189, 34)),
+    m.ChannelEventKind.DIVERGED: ("diverged", "diverged", RED),
+    m.ChannelEventKind.PROTOCOL_ERROR: ("protocol", "protocol error", RED),
+}
+"""Event kinds drawn on a loop's ``packet`` and ``node`` lanes: ``(state, label, colour)``.
+Underruns are drawn by the ``input`` lane (the fallback input), idle slots concern no loop."""
+
+
+def input_state(source: int) -> str | None:
+    entry = _INPUT_STATES.get(source)  # type: ignore[call-overload]
+    return entry[0] if entry else None
+
+
+def slot_state(granted: bool, reply_kind: int | None) -> str | None:
+    if not granted:
+        return None
+    if reply_kind == m.ReplyKind.SEQUENCE:
+        return SLOT_SENT
+    if reply_kind == m.ReplyKind.UNUSED_GRANT:
+        return SLOT_UNUSED
+    return SLOT_NO_REPLY
+
+
+def log10_v(v: float | np.ndarray) -> float | np.ndarray:
+    """log10 V, NaN (a gap in the plot) where V <= 0 or is not finite."""
+    if isinstance(v, np.ndarray):
+        out = np.full(v.shape, np.nan)
+        ok = np.isfinite(v) & (v > 0)
+        out[ok] = np.log10(v[ok])
+        return out
+    return math.log10(v) if math.isfinite(v) and v > 0 else math.nan
+
+
 # --------------------------------------------------------------------------- entity paths
 
 
@@ -78,6 +146,9 @@ class Paths:
 
     def _at(self, *parts: str) -> str:
         return "/".join(p for p in (self.prefix, *parts) if p)
+
+    def loop(self, loop: str) -> str:
+        return self._at("loop", loop)
 
     def state(self, loop: str) -> str:
         return self._at("loop", loop, "state")
@@ -94,8 +165,12 @@ class Paths:
     def v(self, loop: str) -> str:
         return self.state(loop) + "/V"
 
-    def bound(self, loop: str) -> str:
-        return self.state(loop) + "/V_bound"
+    def log_v(self, loop: str) -> str:
+        return self.state(loop) + "/log10_V"
+
+    def fsclf(self, loop: str, what: str) -> str:
+        """``what``: ``bound``, ``held``, ``not_held`` or ``check``."""
+        return self._at("loop", loop, "fsclf", what)
 
     def solve_time(self, loop: str) -> str:
         return self.reply(loop) + "/solve_time_ms"
@@ -103,23 +178,36 @@ class Paths:
     def infeasible(self, loop: str) -> str:
         return self.reply(loop) + "/infeasible"
 
-    @property
-    def tick(self) -> str:
-        return self._at("clock", "tick")
-
-    def grant(self, loop: str) -> str:
-        return f"{self.tick}/{loop}"
+    def lane(self, loop: str, what: str) -> str:
+        """``what``: ``access``, ``input``, ``node``, ``packet`` (StateChange, drawn in this
+        order: the viewer sorts lanes by path) or ``event`` (TextLog)."""
+        return self._at("loop", loop, "channel", what)
 
     @property
     def event(self) -> str:
         return self._at("channel", "event")
 
-    def event_kind(self, kind: m.ChannelEventKind) -> str:
-        return f"{self.event}/{kind.name.lower()}"
+    @property
+    def summary(self) -> str:
+        return self._at("run", "summary")
+
+
+# --------------------------------------------------------------------------- styles
+
+
+def _states(entries) -> object:
+    import rerun as rr
+
+    entries = list(entries)
+    return rr.StateConfiguration(
+        values=[e[0] for e in entries],
+        labels=[e[1] for e in entries],
+        colors=np.array([_rgba(e[2]) for e in entries], dtype=np.uint32),
+    )
 
 
 def _series_styles(paths: Paths, name: str, index: int, n: int, mu: int) -> list[tuple]:
-    """``(entity, static archetype)`` pairs that name and colour a loop's series."""
+    """``(entity, static archetype)`` pairs that name and colour a loop's series and lanes."""
     import rerun as rr
 
     return [
@@ -137,8 +225,25 @@ def _series_styles(paths: Paths, name: str, index: int, n: int, mu: int) -> list
         ),
         (paths.v(name), rr.SeriesLines(names=f"V {name}", colors=color(index), widths=2.0)),
         (
-            paths.bound(name),
-            rr.SeriesLines(names=f"c·V(x(t_block)) {name}", colors=(230, 190, 40), widths=1.5),
+            paths.log_v(name),
+            rr.SeriesLines(names=f"log10 V {name}", colors=color(index), widths=2.0),
+        ),
+        (
+            paths.fsclf(name, "bound"),
+            rr.SeriesPoints(
+                names="bound c·V(x(t_b)) at t_b+M",
+                colors=BOUND,
+                markers="down",
+                marker_sizes=5.0,
+            ),
+        ),
+        (
+            paths.fsclf(name, "held"),
+            rr.SeriesPoints(names="held", colors=GREEN, markers="circle", marker_sizes=5.0),
+        ),
+        (
+            paths.fsclf(name, "not_held"),
+            rr.SeriesPoints(names="not held", colors=RED, markers="cross", marker_sizes=7.0),
         ),
         (
             paths.solve_time(name),
@@ -147,47 +252,11 @@ def _series_styles(paths: Paths, name: str, index: int, n: int, mu: int) -> list
         (
             paths.infeasible(name),
             rr.SeriesPoints(
-                markers="cross", colors=(214, 39, 40), marker_sizes=6.0, names="infeasible"
+                markers="cross", colors=RED, marker_sizes=6.0, names=f"not optimal {name}"
             ),
         ),
-        (
-            paths.grant(name),
-            rr.SeriesPoints(
-                names=f"{name} holds the slot",
-                colors=color(index),
-                markers="circle",
-                marker_sizes=3.0,
-            ),
-        ),
+        (paths.lane(name, "access"), _states(_SLOT_STATES)),
+        (paths.lane(name, "input"), _states(_INPUT_STATES.values())),
+        (paths.lane(name, "packet"), _states(PACKET_KINDS.values())),
+        (paths.lane(name, "node"), _states(NODE_KINDS.values())),
     ]
-
-
-def _event_styles(paths: Paths) -> list[tuple]:
-    import rerun as rr
-
-    return [
-        (
-            paths.event_kind(k),
-            rr.SeriesPoints(names=k.name.lower(), markers=marker, colors=rgb, marker_sizes=size),
-        )
-        for k, (marker, rgb, size) in _EVENT_STYLE.items()
-    ]
-
-
-def block_bound(
-    t: np.ndarray, v: np.ndarray, block_starts: np.ndarray, c: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(mask, bound)``: ``bound[i] = c * V(x(t_b))`` of the block holding tick ``t[mask][i]``.
-
-    ``t``, ``v`` are a loop's state ticks (sorted) and V values, ``block_starts`` the ticks
-    where a block starts. Ticks before the first block start, or whose block start has no
-    recorded state, are left out (``mask`` False).
-    """
-    starts = np.unique(block_starts)
-    if len(starts) == 0 or len(t) == 0:
-        return np.zeros(len(t), bool), v[:0]
-    k = np.searchsorted(starts, t, side="right") - 1
-    t_b = starts[np.maximum(k, 0)]
-    pos = np.minimum(np.searchsorted(t, t_b), len(t) - 1)
-    mask = (k >= 0) & (t[pos] == t_b)
-    return mask, c * v[pos[mask]]
