@@ -21,7 +21,10 @@ from mcap.reader import make_reader
 from schemas import keys
 from schemas.messages import decode
 
-RTOL = 1e-6  # the slack the checks allow an active constraint (ncs.analysis.contraction)
+# the slack the checks allow (ncs.analysis.contraction.tolerance): the controller's own
+# acceptance of a contraction, FEAS_TOL * max(1, |bound|) with FEAS_TOL = 1e-7 (spec-free
+# constant of controller_node/ocp.py, written out again here)
+FEAS_TOL = 1e-7
 
 
 @dataclass
@@ -49,7 +52,8 @@ class Blocks:
             if tb in at and te in at:
                 bound = self.c * self.V[at[tb]]
                 v_end = self.V[at[te]]
-                out.append((tb, te, bound, v_end, bool(v_end <= bound * (1 + RTOL))))
+                met = v_end <= bound + FEAS_TOL * max(1.0, abs(bound))
+                out.append((tb, te, bound, v_end, bool(met)))
         return out
 
 

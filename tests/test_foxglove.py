@@ -123,3 +123,21 @@ def test_a_run_records_its_log_lines_and_channel_events_as_foxglove_logs(tmp_pat
     assert events > 0 and len(channel) == events
     assert all(line.name.startswith("channel/loop-") for line in channel)
     assert all(line.message.startswith("t=") for line in channel)
+    # and the Rerun view shows each node's lines as a text log (the channel's copy not again:
+    # its events are in the view already)
+    from rerun.chunk import RrdReader
+
+    rrd = tmp_path / "rr.rrd"
+    v = subprocess.run(
+        [sys.executable, "-m", "ncs.cli", "view", str(out), "--save", str(rrd)],
+        capture_output=True, text=True, cwd=ROOT, timeout=180,
+    )  # fmt: skip
+    assert v.returncode == 0, v.stderr
+    rows: dict[str, int] = {}
+    for chunk in RrdReader(str(rrd)).stream():
+        if not chunk.is_static:
+            path = chunk.entity_path.lstrip("/")
+            rows[path] = rows.get(path, 0) + chunk.num_rows
+    for node in nodes:
+        assert rows.get(f"log/{node}") == len(logs[f"/log/{node}"]), (node, rows)
+    assert "log/channel" not in rows

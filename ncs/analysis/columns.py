@@ -20,6 +20,7 @@ import numpy as np
 
 from schemas import scenario as sc
 from schemas.errors import ProtocolError
+from schemas.keys import CHANNEL_LOG
 from schemas.messages import ReplyKind, decode_proto
 
 if TYPE_CHECKING:
@@ -84,6 +85,9 @@ class ReplyColumns:
     solve_time_ns: np.ndarray
     iterations: np.ndarray
     problem: list[str]
+    slack: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """``alpha * V_ref - V(x_h)`` of the solve (negative: contraction violated); 0 without
+    stats"""
 
     def __len__(self) -> int:
         return len(self.t)
@@ -157,6 +161,9 @@ class RunData:
     start_ns: int | None
     end_ns: int | None
     loop_names: list[str] = field(default_factory=list)  # every loop of the recording
+    # the nodes' log lines (foxglove.Log on /log/<node>; not /log/channel, the recorder's
+    # copy of the channel events): (node, stamp_ns, foxglove level, text), in log order
+    logs: list[tuple[str, int, int, str]] = field(default_factory=list)
 
     def loop_name(self, index: int) -> str | None:
         for lp in self.loops.values():
@@ -290,6 +297,7 @@ def reply_columns(rows: Iterable[tuple[Any, int]]) -> ReplyColumns:
     time_ns: list[int] = []
     iters: list[int] = []
     problem: list[str] = []
+    slack: list[float] = []
     for p, log_ns in rows:
         t.append(p.t)
         ns.append(log_ns)
@@ -301,12 +309,14 @@ def reply_columns(rows: Iterable[tuple[Any, int]]) -> ReplyColumns:
             time_ns.append(s.solve_time_ns)
             iters.append(s.iterations)
             problem.append(s.problem)
+            slack.append(s.slack)
         else:
             has.append(False)
             status.append(0)
             time_ns.append(0)
             iters.append(0)
             problem.append("")
+            slack.append(0.0)
     T = len(t)
     cols = _sorted_by(
         _i64(t, T),
@@ -317,6 +327,7 @@ def reply_columns(rows: Iterable[tuple[Any, int]]) -> ReplyColumns:
         _i64(time_ns, T),
         _i64(iters, T),
         problem,
+        _f64(slack, T),
     )
     return ReplyColumns(*cols)
 
@@ -350,6 +361,16 @@ def _ticks(tds: list[TopicData]) -> TickColumns:
     return TickColumns(t, ns, slot, list(granted))
 
 
+def _logs(tds: list[TopicData]) -> list[tuple[str, int, int, str]]:
+    rows = [
+        (td.name or "", p.timestamp.seconds * 1_000_000_000 + p.timestamp.nanos, p.level, p.message)
+        for td in tds
+        if td.name != CHANNEL_LOG
+        for p, _ns in _decoded("foxglove.Log", td, td.log_ns)
+    ]
+    return sorted(rows, key=lambda r: r[1])
+
+
 def _first(schema: str, tds: list[TopicData]) -> Any | None:
     for td in tds:
         for p, _ns in _decoded(schema, td, td.log_ns):
@@ -364,7 +385,7 @@ def _empty_states() -> StateColumns:
 
 def _empty_replies() -> ReplyColumns:
     z = np.zeros(0, np.int64)
-    return ReplyColumns(z, z, z, np.zeros(0, bool), z, z, z, [])
+    return ReplyColumns(z, z, z, np.zeros(0, bool), z, z, z, [], np.zeros(0))
 
 
 BLOCK_START_PROBLEM = "OCP-1"

@@ -21,6 +21,7 @@ from ncs.analysis.columns import (
     _empty_states,
     _events,
     _first,
+    _logs,
     _no_gc,
     _replies,
     _states,
@@ -33,7 +34,7 @@ from schemas.errors import ConfigError, NcsError, ProtocolError
 
 log = logging.getLogger(__name__)
 
-ALL_KINDS = frozenset({"tick", "reply", "state", "channel_event", "run_start", "run_stop"})
+ALL_KINDS = frozenset({"tick", "reply", "state", "channel_event", "run_start", "run_stop", "log"})
 """Message kinds :func:`read_run` decodes by default (measurements and Apply are counted)."""
 
 
@@ -165,6 +166,7 @@ def read_run(
         events = (
             _events(by_kind.get("channel_event", [])) if "channel_event" in kinds else _events([])
         )
+        logs = _logs(by_kind.get("log", [])) if "log" in kinds else []
     start_ns = min((min(td.log_ns) for td in topics.values() if td.log_ns), default=None)
     end_ns = max((max(td.log_ns) for td in topics.values() if td.log_ns), default=None)
     prefix = _common_prefix(topics)
@@ -189,6 +191,7 @@ def read_run(
         messages=n,
         start_ns=start_ns,
         end_ns=end_ns,
+        logs=logs,
     )
 
 
