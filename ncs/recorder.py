@@ -74,6 +74,7 @@ class Recorder:
         self.first: dict[str, NodeStatus] = {}  # node -> its first status (READY: its loops)
         self.stop: RunStop | None = None
         self.live = None  # ncs.viz.live.LiveLogger when streaming to Rerun
+        self.fox = None  # ncs.viz.foxglove.FoxgloveLive when serving Foxglove
         self.last_record = time.monotonic()
         self._schema: dict[str, str] = {}  # key -> schema name ("" = raw)
         self._record_pb = m.proto_class(m.RecordBatch)
@@ -101,6 +102,8 @@ class Recorder:
         raw = key if schema or key.endswith("/_invalid") else key + "/_invalid"
         topic = keys.topic(raw)
         self.writer.write(topic, schema, data, log_time_ns=log_ns, publish_time_ns=publish_ns)
+        if self.fox is not None:
+            self.fox.on_record(topic, schema, data, log_ns)
         self.counts[topic] += 1
         self.by_node[node][key] += 1
         if not schema:
@@ -125,6 +128,8 @@ class Recorder:
             self.channel_log, LOG_SCHEMA, line, log_time_ns=log_ns,
             publish_time_ns=ev.stamp_ns or log_ns,
         )  # fmt: skip
+        if self.fox is not None:
+            self.fox.on_record(self.channel_log, LOG_SCHEMA, line, log_ns)
         self.counts[self.channel_log] += 1
 
     def _control(self, key: str, schema: str, data: bytes, log_ns: int) -> None:
@@ -266,6 +271,7 @@ def serve(
     mode: str,
     ticks: int,
     rerun: str | None = None,
+    foxglove: str | None = None,
 ) -> int:
     writer = open_writer(
         out, run_metadata(scenario, run_id=run_id, kind="bus", mode=mode, ticks=ticks)
@@ -279,12 +285,19 @@ def serve(
     try:
         if rerun:
             rec.live = live_logger(scenario, run_id, rerun)
+        live_at = ""
+        if foxglove:
+            from ncs.viz.foxglove import FoxgloveLive, parse_address, run_topics
+
+            rec.fox = FoxgloveLive(*parse_address(foxglove), run_topics(scenario, run_id))
+            live_at = f", live in Foxglove at {rec.fox.url}"
+            log.info("serving the run to Foxglove at %s", rec.fox.url)
         node._keep.append(
             node.session.declare_subscriber(keys.every_record(run_id), backlog.on_sample)
         )
         node.watch()
         node.join(scenario)
-        node.status(NodeState.READY, f"recording to {out}")
+        node.status(NodeState.READY, f"recording to {out}{live_at}")
         last_flush = time.monotonic()
         ending_by: float | None = None  # once the run is over: the bound of the wait
 
@@ -348,6 +361,8 @@ def serve(
         if rec.live is not None:
             rec.live.stream.flush()
             rec.live.stream.disconnect()
+        if rec.fox is not None:
+            rec.fox.close()
     print(
         f"recorder: {total} messages on {len(rec.counts)} topics in {out}"
         f"{f', {rec.invalid} invalid payloads kept raw' if rec.invalid else ''}",
@@ -387,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ticks", type=int)
     p.add_argument("--clock", choices=("lockstep", "realtime"))
     p.add_argument("--rerun", metavar="URL|spawn", help="also stream to a Rerun viewer")
+    p.add_argument(
+        "--foxglove", metavar="HOST:PORT", help="also serve the run over Foxglove's WebSocket"
+    )
     args = p.parse_args(argv)
     return node_main(
         args,
@@ -399,6 +417,7 @@ def main(argv: list[str] | None = None) -> int:
             mode=args.clock or scenario.run.mode,
             ticks=args.ticks or scenario.run.ticks,
             rerun=args.rerun,
+            foxglove=args.foxglove,
         ),
     )
 

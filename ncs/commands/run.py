@@ -84,6 +84,15 @@ def register(sub) -> None:
         "rerun+http://127.0.0.1:9876/proxy); fed by the recorder, so it cannot "
         "change the loops' timing",
     )
+    p.add_argument(
+        "--foxglove",
+        nargs="?",
+        const="127.0.0.1:8765",
+        metavar="HOST:PORT",
+        help="serve the run live over the Foxglove WebSocket protocol (default "
+        "127.0.0.1:8765; in Foxglove: Open connection, Foxglove WebSocket); fed by the "
+        "recorder like --rerun; needs the foxglove extra",
+    )
     p.set_defaults(func=cmd_run)
 
 
@@ -121,6 +130,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         check_endpoint(args.connect)
     out = args.out or Path("runs") / f"{Path(args.scenario).stem}.mcap"
     rerun = args.rerun
+    if args.foxglove:  # bad address or no sdk: exit 2 before any process starts
+        from ncs.viz.foxglove import parse_address, require_sdk
+
+        host, port = parse_address(args.foxglove)
+        require_sdk()
+        print(f"ncs run: live in Foxglove: open ws://{host}:{port} (Foxglove WebSocket)")
     if rerun == "spawn" and not has_display():
         # the run is what matters: record it, and say that it could not be watched live
         print(
@@ -150,6 +165,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             max_lead=args.max_lead,
             external=args.external,
             rerun=rerun,
+            foxglove=args.foxglove,
             hub_mode=args.hub,
             on_start=lambda kids, logdir: _started(scenario, kids, logdir),
         )

@@ -80,6 +80,7 @@ def plan(
     group: bool,
     zenoh_config: str | None = None,
     rerun: str | None = None,
+    foxglove: str | None = None,
     max_lead: int | None = None,
     external: Sequence[str] = (),
     ready_timeout_s: float | None = None,
@@ -98,6 +99,8 @@ def plan(
     rec = ["--out", str(out), "--ticks", str(ticks), "--clock", mode, *wait]
     if rerun:
         rec += ["--rerun", rerun]
+    if foxglove:
+        rec += ["--foxglove", foxglove]
     kids = [Child("recorder", _node_argv("ncs.recorder", extra=rec, **common))]
     for role, module in (("plant", "plant_node"), ("controller", "controller_node")):
         own = [n for n in names if f"{role}/{n}" not in ext]
