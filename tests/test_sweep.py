@@ -329,6 +329,20 @@ def test_interrupt_keeps_finished_points(tmp_path):
     assert outcome.interrupted and [r.point.period for r in outcome.results] == [3]
 
 
+def test_a_stopped_point_leaves_no_recording(tmp_path):
+    """``run_point(stop=...)``, what a cluster worker uses to end a cancelled point."""
+    import threading
+
+    (point,) = points.period_points(sc.load(SINGLE), [3], ticks=12)
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(runner.PointStopped, match="p03 stopped at tick 0"):
+        runner.run_point(point, runner.RunOptions(out_dir=str(tmp_path)), stop=stop)
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["p03.toml"]
+    res = runner.run_point(point, runner.RunOptions(out_dir=str(tmp_path)), stop=threading.Event())
+    assert res.files["mcap"] == str(tmp_path / "p03.mcap")
+
+
 @pytest.mark.slow
 def test_ctrl_c_with_two_jobs_prints_partial_table_and_exits_130(tmp_path):
     out = tmp_path / "sweep"

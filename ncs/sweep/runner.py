@@ -1,5 +1,6 @@
 """Running a sweep's points: in this process, or each as a real ``ncs run`` (``--bus``), one
-after the other or in a pool of worker processes; Ctrl-C keeps what finished.
+after the other or in a pool of worker processes; Ctrl-C keeps what finished. (On a Dask
+cluster: :mod:`ncs.sweep.cluster`, which runs :func:`run_point` on the workers.)
 
 Every point is written as ``DIR/<label>.toml``, run exactly as ``ncs simulate`` of that file
 would run it (or, with ``--bus``, by ``ncs run`` as separate processes), recorded to
@@ -16,6 +17,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -48,6 +50,11 @@ class RunOptions:
     samples: int = 64
     record: bool = True
     bus_timeout_s: float | None = None  # --timeout of ncs run (its default when None)
+    python_path: tuple[str, ...] = ()  # put before PYTHONPATH of a --bus point's ncs run
+
+
+class PointStopped(Exception):
+    """A point's ``stop`` event was set while it ran (:func:`run_point`); nothing was kept."""
 
 
 @dataclass
@@ -78,8 +85,15 @@ class PointResult:
         }
 
 
-def run_point(point: Point, opts: RunOptions) -> PointResult:
-    """Run one point (in this process, or with ``opts.bus`` by ``ncs run``) and measure it."""
+def run_point(
+    point: Point, opts: RunOptions, *, stop: threading.Event | None = None
+) -> PointResult:
+    """Run one point (in this process, or with ``opts.bus`` by ``ncs run``) and measure it.
+
+    Setting ``stop`` (from another thread) ends the point within a tick, or for ``--bus``
+    within 0.2 s plus the time ``ncs run`` takes to stop its processes, with
+    :class:`PointStopped` and no recording left behind.
+    """
     start = time.perf_counter()
     out = Path(opts.out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -90,9 +104,9 @@ def run_point(point: Point, opts: RunOptions) -> PointResult:
         log.debug("%s", w)
     files = {"scenario": str(toml_path)}
     if opts.bus:
-        per_loop = _run_bus(scenario, toml_path, out, point.label, opts, files)
+        per_loop = _run_bus(scenario, toml_path, out, point.label, opts, files, stop)
     else:
-        per_loop = _run_inprocess(scenario, out, point.label, opts, files)
+        per_loop = _run_inprocess(scenario, out, point.label, opts, files, stop)
     metrics = {}
     seed = scenario.run.seed
     for lp in scenario.loops:
@@ -126,17 +140,31 @@ def _partial(path: Path) -> Path:
 
 
 def _run_inprocess(
-    scenario: sc.Scenario, out: Path, label: str, opts: RunOptions, files: dict[str, str]
+    scenario: sc.Scenario,
+    out: Path,
+    label: str,
+    opts: RunOptions,
+    files: dict[str, str],
+    stop: threading.Event | None,
 ) -> dict[str, PerLoop]:
     T = scenario.run.ticks
     writer = emit = None
+    tick = None
+    if stop is not None:
+
+        def tick(t: int) -> None:
+            if stop.is_set():
+                raise PointStopped(f"{label} stopped at tick {t}")
+
     final = out / f"{label}.mcap"
     part = _partial(final)
     if opts.record:
         _track(partial=part)
         writer, emit = simulation_writer(part, scenario, ticks=T, run_id=run_id(label))
     try:
-        res = simulate(scenario, ticks=T, emit=emit, solver=opts.solver, run_id=run_id(label))
+        res = simulate(
+            scenario, ticks=T, emit=emit, solver=opts.solver, run_id=run_id(label), progress=tick
+        )
     except BaseException:
         if writer is not None:
             writer.close()
@@ -183,25 +211,39 @@ def _run_bus(
     label: str,
     opts: RunOptions,
     files: dict[str, str],
+    stop: threading.Event | None,
 ) -> dict[str, PerLoop]:
     final = out / f"{label}.mcap"
     part = _partial(final)
     part.unlink(missing_ok=True)
     cmd = bus_command(toml_path, part, label, opts.bus_timeout_s)
     log.info("bus point %s: %s", label, " ".join(cmd))
+    env = None
+    if opts.python_path:
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(
+            [*opts.python_path, *filter(None, [env.get("PYTHONPATH")])]
+        )
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        stdin=subprocess.DEVNULL,
+        env=env,
     )
     _track(partial=part, child=proc)
     try:
-        stdout, stderr = proc.communicate()
-    except BaseException:  # Ctrl-C (--jobs 1): let ncs run stop its processes
-        proc.send_signal(signal.SIGINT)
+        stdout, stderr = _communicate(proc, stop, label)
+    except BaseException:  # Ctrl-C (--jobs 1), or stopped: let ncs run stop its processes
+        # SIGTERM when stopped: ncs run takes it as Ctrl-C, also where SIGINT is ignored (a
+        # worker of a local Dask cluster, which the terminal's Ctrl-C must not reach)
+        proc.send_signal(signal.SIGINT if stop is None else signal.SIGTERM)
         try:
-            proc.wait(timeout=30)
+            proc.communicate(timeout=30)  # not wait(): its output must not fill the pipes
         except subprocess.TimeoutExpired:
             proc.kill()
-            proc.wait()
+            proc.communicate()
         part.unlink(missing_ok=True)
         raise
     finally:
@@ -213,6 +255,20 @@ def _run_bus(
     os.replace(part, final)
     files["mcap"] = str(final)
     return read_recording(final, scenario)
+
+
+def _communicate(
+    proc: subprocess.Popen, stop: threading.Event | None, label: str
+) -> tuple[str, str]:
+    """``proc.communicate()``; with ``stop``, looking at it every 0.2 s (PointStopped)."""
+    if stop is None:
+        return proc.communicate()
+    while True:
+        try:
+            return proc.communicate(timeout=0.2)
+        except subprocess.TimeoutExpired:  # retrying communicate() loses no output
+            if stop.is_set():
+                raise PointStopped(f"{label} stopped") from None
 
 
 def read_recording(path: str | Path, scenario: sc.Scenario) -> dict[str, PerLoop]:
