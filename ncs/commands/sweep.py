@@ -7,10 +7,12 @@ Answered with runs, not guesses: see ``ncs sweep --help`` (:data:`HELP`) and the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from ncs.commands.argtypes import nonneg_int, positive_int, tick_count
@@ -41,6 +43,11 @@ slot, each loop at least once, up to rotation), M = the length; ranked by total 
 runs once, at its root length; (2) Algorithm 1 loops and Algorithm 2 loops on their exact,
 undisturbed model (with M following the period) appear exactly once per period, since a second
 grant inside their block stays unused.
+
+--dask ADDRESS runs every point as a task on the Dask cluster whose scheduler is at ADDRESS
+(tcp://HOST:8786), or on a cluster of N local worker processes (local:N); the results, the table
+and the files under --out are those of a local sweep. Needs the 'cluster' extra
+(pip install 'ncs-cosim[cluster]') here and the project installed on every worker.
 
 Stable verdict: max V over the last period-aligned window of the run <= SETTLE * V(x(0))
 (--settle, default 1e-3); infeasible solves do not enter it. Ctrl-C keeps the finished points,
@@ -98,6 +105,12 @@ def register(subparsers) -> None:
         help="run K points in parallel processes (1)",
     )
     p.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        help="run every point as a task on the Dask cluster at ADDRESS (tcp://HOST:PORT), "
+        "or on N local worker processes (local:N)",
+    )
+    p.add_argument(
         "--bus",
         action="store_true",
         help="run every point as a real multi-process run (`ncs run`) instead of in-process",
@@ -141,11 +154,29 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_sweep)
 
 
+@contextlib.contextmanager
+def _progress(total: int, where: str, disabled: bool) -> Iterator[Callable | None]:
+    """A progress bar over the points; yields what to call after each (None: no bar)."""
+    bar = progress(total, f"sweep ({where})", unit="point", disabled=disabled)
+    try:
+        yield (lambda r: bar.update(1)) if bar else None
+    finally:
+        if bar is not None:
+            bar.close()
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from ncs.sweep.figure import plot_png
     from ncs.sweep.report import period_table, report_json, sequence_table
     from ncs.sweep.runner import RunOptions, run_points
 
+    if args.dask is not None:
+        from ncs.sweep.cluster import parse_address, require_distributed
+
+        if args.jobs != 1:
+            raise ConfigError("--jobs and --dask exclude each other (the workers are the jobs)")
+        parse_address(args.dask)
+        require_distributed()
     scenario = load_scenario(args.scenario, args.loops)
     loops = sc.parse_loop_list(args.loops)
     keep_M = pinned(scenario, args.keep_M)
@@ -189,20 +220,22 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         samples=args.samples,
         record=not args.no_record,
     )
-    bar = progress(
-        len(points),
-        f"sweep ({args.jobs} job{'s' * (args.jobs > 1)})",
-        unit="point",
-        disabled=args.no_progress,
-    )
     started = time.perf_counter()
-    try:
-        outcome = run_points(
-            points, opts, jobs=args.jobs, on_done=(lambda r: bar.update(1)) if bar else None
-        )
-    finally:
-        if bar is not None:
-            bar.close()
+    if args.dask is None:
+        where = f"{args.jobs} job{'s' * (args.jobs > 1)}"
+        with _progress(len(points), where, args.no_progress) as on_done:
+            outcome = run_points(points, opts, jobs=args.jobs, on_done=on_done)
+    else:
+        from ncs.sweep import cluster
+
+        bundle, needed = cluster.module_bundle(cluster.python_modules(scenario.text))
+        with cluster.connect(args.dask) as conn:
+            cluster.check_workers(conn.client, needed)
+            where = conn.description
+            with _progress(len(points), where, args.no_progress) as on_done:
+                outcome = cluster.run_on_cluster(
+                    points, opts, conn.client, bundle=bundle, on_done=on_done
+                )
     wall = time.perf_counter() - started
     names = [lp.name for lp in chosen]
     title = f"{Path(scenario.path).name}: {ticks} ticks, seed {seed}"
@@ -230,8 +263,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     else:
         print(
             f"{title}; {len(outcome.results)} of {len(points)} points in {wall:.1f} s "
-            f"({'bus' if args.bus else 'in-process'}, {args.jobs} job"
-            f"{'s' * (args.jobs > 1)}); files in {out_dir}"
+            f"({'bus' if args.bus else 'in-process'}, {where}); files in {out_dir}"
         )
         if outcome.results:
             print(
