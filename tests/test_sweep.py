@@ -240,6 +240,13 @@ def test_sequence_enumeration_complete_and_rotation_free(n, k_max, data):
     assert [len(s) for s in seqs] == sorted(len(s) for s in seqs)
 
 
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 4), k=st.integers(1, 8), prim=st.booleans())
+def test_sequence_count_is_the_enumerated_count(n, k, prim):
+    seqs = sequences.access_sequences(n, k, min_len=k, primitive_only=prim) if k >= n else []
+    assert sequences.sequence_count(n, k, primitive_only=prim) == len(seqs)
+
+
 @given(st.lists(st.integers(0, 3), min_size=1, max_size=9), st.integers(0, 20))
 def test_canonical_rotation_is_rotation_invariant(seq, r):
     r %= len(seq)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Iterator, Sequence
 
 from schemas import scenario as sc
@@ -106,6 +107,48 @@ def access_sequences(
                 continue
             out.append(s)
     return out
+
+
+def _words_using_all(n_loops: int, length: int) -> int:
+    """Words of ``length`` over ``n_loops`` letters in which every letter occurs."""
+    return sum(
+        (-1) ** j * math.comb(n_loops, j) * (n_loops - j) ** length for j in range(n_loops + 1)
+    )
+
+
+def _mobius(n: int) -> int:
+    out, k, p = 1, n, 2
+    while p * p <= k:
+        if k % p == 0:
+            k //= p
+            if k % p == 0:
+                return 0
+            out = -out
+        p += 1
+    return -out if k > 1 else out
+
+
+def sequence_count(n_loops: int, length: int, *, primitive_only: bool = True) -> int:
+    """How many sequences of ``length`` :func:`access_sequences` lists without rule 2.
+
+    Necklaces (classes under rotation) of ``length`` over ``n_loops`` letters using every
+    letter, counted, not enumerated: the aperiodic ones are ``(1/k) sum_{d | k} mu(k/d)
+    W(d)`` with ``W(d)`` the words of length ``d`` using every letter (Moebius inversion of
+    ``W(k) = sum_{d | k} d A(d)``); with ``primitive_only`` off, each periodic necklace is a
+    repetition of exactly one aperiodic one of a length dividing ``k``. Grows like
+    ``L^K / K``: what sizes a search before it runs.
+    """
+    if n_loops < 1 or length < 1:
+        return 0
+    divisors = [d for d in range(1, length + 1) if length % d == 0]
+
+    def aperiodic(k: int) -> int:
+        ds = [d for d in range(1, k + 1) if k % d == 0]
+        return sum(_mobius(k // d) * _words_using_all(n_loops, d) for d in ds) // k
+
+    if primitive_only:
+        return aperiodic(length)
+    return sum(aperiodic(d) for d in divisors)
 
 
 def once_loops(
