@@ -1,4 +1,4 @@
-"""Sweep throughput: points per minute of ``ncs sweep`` with one and with two worker processes.
+"""Sweep throughput: points per minute of ``ncs sweep`` with worker processes or on Dask.
 
 The workload is the sequence search of ``scenarios/three-loops.toml`` (three different plants
 on one channel, pruned as ``ncs sweep --sequences`` prunes) up to ``--max-period`` (default 6:
@@ -12,7 +12,15 @@ and the recordings. Every configuration must give the same numbers; the section 
 
 Target (issue 5): speed-up of ``--jobs 2`` over ``--jobs 1`` >= 1.6 on two cores.
 
-    python -m bench sweep [--max-period K] [--jobs 1 2 4] [--ticks T] [--repeats R]
+``--dask ADDRESS ...`` adds configurations run as ``ncs sweep --dask ADDRESS`` runs them
+(``local:2``: a local cluster of two worker processes, started and stopped inside the timed
+wall, as a user waits for it); for each, the start-up (cluster, connection, worker check)
+is also reported alone, and the cost of a task to Dask itself: the wall time per task of
+200 tasks that do nothing, one after the other on one worker thread. The section also
+prints how many access sequences a search over ``L`` loops up to length ``K`` runs (pruning
+rule 1; ``sequences.sequence_count``), to size a cluster with.
+
+    python -m bench sweep [--max-period K] [--jobs 1 2 4] [--dask local:2] [--ticks T] [--repeats R]
     python -m bench.sweep ...   (the same, without the bench runner)
 """
 
@@ -43,19 +51,69 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=1,
         help="interleaved repetitions of every --jobs value; medians reported (1)",
     )
+    p.add_argument(
+        "--dask",
+        nargs="*",
+        default=[],
+        metavar="ADDRESS",
+        help="also on these Dask clusters (local:N, or a scheduler address)",
+    )
     p.add_argument("--no-record", action="store_true", help="no MCAP per point")
 
 
-def _time_sweep(points, opts, jobs: int) -> tuple[float, list]:
+COUNT_LOOPS = range(1, 6)
+COUNT_LENGTHS = range(1, 11)
+
+
+def sequence_counts() -> dict[str, list[int]]:
+    """L -> the number of sequences a search up to K = 1..10 runs (rule 1 only)."""
+    from ncs.sweep.sequences import sequence_count
+
+    return {
+        str(L): [sum(sequence_count(L, k) for k in range(L, K + 1)) for K in COUNT_LENGTHS]
+        for L in COUNT_LOOPS
+    }
+
+
+def _time_sweep(points, opts, config: str) -> tuple[float, list, dict]:
+    """Wall time of one configuration (``"jobs J"`` or ``"dask ADDRESS"``), results, extras."""
     from ncs.sweep import metrics, runner
 
     metrics._certified.cache_clear()  # every configuration pays for its own certification
+    extra: dict = {}
     t0 = time.perf_counter()
-    outcome = runner.run_points(points, opts, jobs=jobs)
-    wall = time.perf_counter() - t0
+    kind, _, value = config.partition(" ")
+    if kind == "jobs":
+        outcome = runner.run_points(points, opts, jobs=int(value))
+    else:
+        from ncs.sweep import cluster
+
+        with cluster.connect(value) as conn:
+            cluster.check_workers(conn.client)
+            extra["startup_s"] = round(time.perf_counter() - t0, 3)
+            extra["workers"] = conn.workers
+            outcome = cluster.run_on_cluster(points, opts, conn.client)
+            wall = time.perf_counter() - t0
+            extra["noop_task_ms"] = round(_noop_task_ms(conn.client), 2)
+    if kind == "jobs":
+        wall = time.perf_counter() - t0
     if outcome.failed or outcome.interrupted:
-        raise RuntimeError(f"sweep with --jobs {jobs} did not finish: {outcome.failed}")
-    return wall, outcome.results
+        raise RuntimeError(f"sweep with {config} did not finish: {outcome.failed}")
+    return wall, outcome.results, extra
+
+
+def _noop(x: int) -> int:
+    return x
+
+
+def _noop_task_ms(client, n: int = 200) -> float:
+    """Wall time per task of ``n`` tasks doing nothing, one at a time on one worker."""
+    (w, *_) = sorted(client.nthreads())
+    client.submit(_noop, -1, workers=[w], pure=False).result()  # the function is known there
+    t0 = time.perf_counter()
+    for i in range(n):
+        client.submit(_noop, i, workers=[w], pure=False).result()
+    return 1e3 * (time.perf_counter() - t0) / n
 
 
 def run(args: argparse.Namespace | None = None) -> dict:
@@ -67,6 +125,9 @@ def run(args: argparse.Namespace | None = None) -> dict:
     max_period = getattr(args, "max_period", None) or 6
     ticks = getattr(args, "ticks", None)
     jobs_list = list(getattr(args, "jobs", None) or [1, 2])
+    configs = [f"jobs {j}" for j in jobs_list] + [
+        f"dask {a}" for a in (getattr(args, "dask", None) or [])
+    ]
     record = not getattr(args, "no_record", False)
     repeats = max(1, getattr(args, "repeats", None) or 1)
     scenario = sc.load(scenario_path)
@@ -74,36 +135,46 @@ def run(args: argparse.Namespace | None = None) -> dict:
         len(scenario.loops), max_period, once=sequences.once_loops(scenario, None)
     )
     points = sweep_points.sequence_points(scenario, seqs, ticks=ticks)
-    walls: dict[int, list[float]] = {j: [] for j in jobs_list}
-    same: dict[int, bool] = dict.fromkeys(jobs_list, True)
+    walls: dict[str, list[float]] = {c: [] for c in configs}
+    extras: dict[str, list[dict]] = {c: [] for c in configs}
+    same: dict[str, bool] = dict.fromkeys(configs, True)
     reference = None
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="bench-sweep-") as tmp:
         for rep in range(repeats):  # interleaved, so that a busy moment hits every value
-            for jobs in jobs_list:
-                opts = runner.RunOptions(
-                    out_dir=os.path.join(tmp, f"r{rep}-jobs{jobs}"), record=record
-                )
-                wall, results = _time_sweep(points, opts, jobs)
+            for i, config in enumerate(configs):
+                opts = runner.RunOptions(out_dir=os.path.join(tmp, f"r{rep}-c{i}"), record=record)
+                wall, results, extra = _time_sweep(points, opts, config)
                 numbers = [
                     (r.point.label, {k: m.to_json() for k, m in r.loops.items()}) for r in results
                 ]
                 if reference is None:
                     reference = numbers
-                same[jobs] &= numbers == reference
-                walls[jobs].append(wall)
+                same[config] &= numbers == reference
+                walls[config].append(wall)
+                extras[config].append(extra)
     load_after = os.getloadavg()
     rows: dict[str, dict] = {}
-    for jobs in jobs_list:
-        wall = statistics.median(walls[jobs])
-        rows[str(jobs)] = {
-            "jobs": jobs,
+    for config in configs:
+        wall = statistics.median(walls[config])
+        row = {
+            "config": config,
             "wall_s": round(wall, 3),
-            "wall_s_all": [round(w, 3) for w in walls[jobs]],
+            "wall_s_all": [round(w, 3) for w in walls[config]],
             "points_per_minute": round(60.0 * len(points) / wall, 1),
-            "same_numbers_as_first": same[jobs],
+            "same_numbers_as_first": same[config],
         }
-    base = rows[str(jobs_list[0])]["wall_s"]
+        if config.startswith("jobs "):
+            row["jobs"] = int(config.split()[1])
+        for key in ("startup_s", "noop_task_ms"):
+            if extras[config] and key in extras[config][0]:
+                row[key] = statistics.median(e[key] for e in extras[config])
+        if "startup_s" in row:
+            row["points_per_minute_after_startup"] = round(
+                60.0 * len(points) / (wall - row["startup_s"]), 1
+            )
+        rows[config] = row
+    base = rows[configs[0]]["wall_s"]
     for row in rows.values():
         row["speedup"] = round(base / row["wall_s"], 2)
     out = {
@@ -119,9 +190,10 @@ def run(args: argparse.Namespace | None = None) -> dict:
         "runs": rows,
         "target_speedup": TARGET_SPEEDUP,
         "load_average_1min": [round(load_before[0], 2), round(load_after[0], 2)],
+        "sequence_counts": sequence_counts(),
     }
-    if "1" in rows and "2" in rows:
-        out["speedup_2_over_1"] = round(rows["1"]["wall_s"] / rows["2"]["wall_s"], 2)
+    if "jobs 1" in rows and "jobs 2" in rows:
+        out["speedup_2_over_1"] = round(rows["jobs 1"]["wall_s"] / rows["jobs 2"]["wall_s"], 2)
         out["target_met"] = out["speedup_2_over_1"] >= TARGET_SPEEDUP
     return out
 
@@ -131,19 +203,28 @@ def report(result: dict) -> str:
         f"ncs sweep throughput: {result['scenario']}, {result['mode']}: "
         f"{result['points']} points of {result['ticks']} ticks, {result['cpus']} cpus, "
         f"median of {result['repeats']}, load average {result['load_average_1min']}",
-        f"{'jobs':>4} {'wall s':>8} {'points/min':>10} {'speed-up':>8} {'same numbers':>12}",
+        f"{'configuration':<28} {'wall s':>8} {'points/min':>10} {'speed-up':>8} "
+        f"{'same numbers':>12} {'start-up s':>10} {'no-op task ms':>13}",
     ]
     for row in result["runs"].values():
         same = "yes" if row["same_numbers_as_first"] else "NO"
+        up = f"{row['startup_s']:.2f}" if "startup_s" in row else ""
+        noop = f"{row['noop_task_ms']:.2f}" if "noop_task_ms" in row else ""
         lines.append(
-            f"{row['jobs']:>4} {row['wall_s']:>8.2f} {row['points_per_minute']:>10.1f} "
-            f"{row['speedup']:>8.2f} {same:>12}"
+            f"{row['config']:<28} {row['wall_s']:>8.2f} {row['points_per_minute']:>10.1f} "
+            f"{row['speedup']:>8.2f} {same:>12} {up:>10} {noop:>13}"
         )
     if "speedup_2_over_1" in result:
         lines.append(
             f"speed-up --jobs 2 / --jobs 1: {result['speedup_2_over_1']:.2f} (target >= "
             f"{result['target_speedup']}: {'met' if result['target_met'] else 'NOT met'})"
         )
+    counts = result.get("sequence_counts")
+    if counts:
+        lines.append("access sequences a search runs (rule 1), loops L by longest length K:")
+        lines.append("   L " + "".join(f"{f'K={k}':>9}" for k in COUNT_LENGTHS))
+        for L, row in counts.items():
+            lines.append(f"{L:>4} " + "".join(f"{n:>9}" for n in row))
     return "\n".join(lines)
 
 
