@@ -240,6 +240,13 @@ def test_sequence_enumeration_complete_and_rotation_free(n, k_max, data):
     assert [len(s) for s in seqs] == sorted(len(s) for s in seqs)
 
 
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 4), k=st.integers(1, 8), prim=st.booleans())
+def test_sequence_count_is_the_enumerated_count(n, k, prim):
+    seqs = sequences.access_sequences(n, k, min_len=k, primitive_only=prim) if k >= n else []
+    assert sequences.sequence_count(n, k, primitive_only=prim) == len(seqs)
+
+
 @given(st.lists(st.integers(0, 3), min_size=1, max_size=9), st.integers(0, 20))
 def test_canonical_rotation_is_rotation_invariant(seq, r):
     r %= len(seq)
@@ -327,6 +334,20 @@ def test_interrupt_keeps_finished_points(tmp_path):
 
     outcome = runner.run_points(pts, opts, jobs=1, on_done=on_done)
     assert outcome.interrupted and [r.point.period for r in outcome.results] == [3]
+
+
+def test_a_stopped_point_leaves_no_recording(tmp_path):
+    """``run_point(stop=...)``, what a cluster worker uses to end a cancelled point."""
+    import threading
+
+    (point,) = points.period_points(sc.load(SINGLE), [3], ticks=12)
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(runner.PointStopped, match="p03 stopped at tick 0"):
+        runner.run_point(point, runner.RunOptions(out_dir=str(tmp_path)), stop=stop)
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["p03.toml"]
+    res = runner.run_point(point, runner.RunOptions(out_dir=str(tmp_path)), stop=threading.Event())
+    assert res.files["mcap"] == str(tmp_path / "p03.mcap")
 
 
 @pytest.mark.slow
