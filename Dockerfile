@@ -1,7 +1,7 @@
 # One image for every ncs-cosim process (scheduler, plant, controller, recorder, ncs router).
 # docker-compose.yml builds it as ncs-cosim:0.1.0 and starts one container per process.
-# The dependencies are those of pyproject.toml (its pins: eclipse-zenoh==1.10.2, ...),
-# installed from it, so the image and a development venv run the same versions.
+# The dependencies are those of pyproject.toml (eclipse-zenoh==1.10.2, ...) at the versions
+# of constraints.txt, so the image and a development venv run the same versions.
 FROM python:3.11.7-slim-bookworm
 
 ENV PYTHONUNBUFFERED=1 \
@@ -11,8 +11,14 @@ ENV PYTHONUNBUFFERED=1 \
 
 WORKDIR /app
 
-# dependencies first (a layer that changes only with pyproject.toml), then the code
-COPY pyproject.toml README.md ./
+# dependencies first, in a layer that changes only with pyproject.toml and constraints.txt
+# (editing the source does not reinstall them): the runtime dependencies that pyproject.toml
+# lists, at the versions of constraints.txt, the lock file of the development set-up too
+COPY pyproject.toml constraints.txt ./
+RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt \
+    && pip install -c constraints.txt -r /tmp/requirements.txt
+# then the code, without touching the dependencies
+COPY README.md ./
 COPY schemas/ schemas/
 COPY dynamics/ dynamics/
 COPY bus/ bus/
@@ -20,7 +26,7 @@ COPY plant_node/ plant_node/
 COPY controller_node/ controller_node/
 COPY scheduler/ scheduler/
 COPY ncs/ ncs/
-RUN pip install .
+RUN pip install --no-deps .
 
 COPY scenarios/ scenarios/
 COPY config/ config/

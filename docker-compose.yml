@@ -1,10 +1,16 @@
 # scenarios/round-robin.toml as one container per process, through a Zenoh router:
 #
-#   mkdir -p runs && docker compose up --build
+#   mkdir -p runs
+#   NCS_UID=$(id -u) NCS_GID=$(id -g) docker compose up --build -d
+#   docker compose wait recorder; echo "exit $?"    # the run's exit code
+#   docker compose down
 #
 # The recorder writes runs/compose.mcap (then `ncs export runs/compose.mcap --csv -` equals
-# `ncs simulate scenarios/round-robin.toml --csv -`). The run's containers exit when the run
-# ends; the router keeps running until `docker compose down`.
+# `ncs simulate scenarios/round-robin.toml --csv -`) as NCS_UID:NCS_GID (default 1000:1000).
+# The run's containers exit when the run ends, the recorder last, with the run's exit code
+# (0: completed and every message recorded). The router keeps running until `docker compose
+# down`, so a plain `docker compose up` does not return; --exit-code-from is no substitute
+# (it stops every container when the first one exits, the recorder with them).
 #
 # Every process is what `ncs run scenarios/round-robin.toml --connect tcp/router:7447
 # --run-id compose` would start (ncs.launch.plan.plan), with the fixed run id "compose", client

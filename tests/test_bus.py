@@ -560,8 +560,12 @@ def test_a_reply_that_does_not_come_within_a_second_is_a_miss_then_and_only_once
     for e in given_up:
         assert e.t - int(grant.search(e.detail).group(1)) >= horizon
     assert len({e.t for e in given_up}) > 1  # logged as they are given up, not all at the end
+    # every grant whose measurement the controller skipped is one miss too. Not asserted:
+    # that there are such grants. Where the lag builds up depends on the load: once (CI,
+    # two busy processes beside the run) the plant fell behind the controller, its
+    # measurements came one at a time and late, so replies were given up and none skipped
     skipped = {t for e in events if e.kind == ChannelEventKind.SKIPPED_MEASUREMENT for t in e.ticks}
-    assert skipped and skipped <= set(per_grant)  # every unanswered grant is one miss
+    assert skipped <= set(per_grant)
 
 
 def test_a_plant_applies_the_ticks_a_runstop_overtook(tmp_path):

@@ -262,7 +262,15 @@ def test_dockerfile_pins_its_base_and_installs_from_pyproject(pyproject) -> None
     req = pyproject["project"]["requires-python"]
     minor = re.search(r"python:(\d+\.\d+)", froms[0]).group(1)
     assert req == f">={minor}", f"base image Python {minor} vs requires-python {req}"
-    assert "COPY pyproject.toml" in text and "RUN pip install ." in text
+    # the dependency layer: only pyproject.toml and the lock file copied before it, the
+    # source after it (an edit of the source must not reinstall ~1.3 GB of wheels)
+    first_source = min(text.index(f"COPY {d}") for d in ("schemas/", "ncs/", "bus/"))
+    deps = text.index("COPY pyproject.toml constraints.txt ./")
+    install_deps = text.index("pip install -c constraints.txt -r /tmp/requirements.txt")
+    assert deps < install_deps < first_source < text.index("RUN pip install --no-deps .")
+    assert [ln for ln in lines[: lines.index("COPY README.md ./")] if ln.startswith("COPY")] == [
+        "COPY pyproject.toml constraints.txt ./"
+    ]
     # anything named with a version in the Dockerfile must agree with pyproject.toml
     pins = _pins(pyproject)
     for pkg, ver in re.findall(r"([A-Za-z0-9_.\-]+)==([0-9][\w.\-]*)", text):
@@ -280,6 +288,24 @@ def test_dockerfile_pins_its_base_and_installs_from_pyproject(pyproject) -> None
         "schemas/",
     ):
         assert f"COPY {d}" in text, d
+
+
+def test_dockerfile_installs_exactly_the_runtime_dependencies_of_pyproject(
+    pyproject, tmp_path
+) -> None:
+    """The dependency layer's own command, run here on a copy of pyproject.toml: it lists the
+    runtime dependencies, and none of the test extra."""
+    text = DOCKERFILE.read_text(encoding="utf-8")
+    cmd = re.search(r'RUN python -c "(.+?)" > /tmp/requirements.txt', text).group(1)
+    (tmp_path / "pyproject.toml").write_text((ROOT / "pyproject.toml").read_text("utf-8"), "utf-8")
+    out = subprocess.run(
+        [sys.executable, "-c", cmd],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    assert out.splitlines() == pyproject["project"]["dependencies"]
 
 
 def test_dockerignore_keeps_local_state_out() -> None:

@@ -35,7 +35,6 @@ RUNTIME_MODULES = (
     "numpy",
     "zenoh",
     "mcap",
-    "mcap_protobuf",
     "google.protobuf",
     "zstandard",
     "lz4",
