@@ -81,7 +81,7 @@ def _ncs(*argv: str) -> tuple[float, float, str]:
     """Wall and CPU seconds of ``ncs ARGV`` (and every process it started), its output."""
     cpu0, t0 = _children_cpu_s(), time.perf_counter()
     r = subprocess.run(
-        [sys.executable, "-m", "ncs.cli", *argv], capture_output=True, text=True, cwd=ROOT
+        [sys.executable, "-m", "ncs", *argv], capture_output=True, text=True, cwd=ROOT
     )
     wall, cpu = time.perf_counter() - t0, _children_cpu_s() - cpu0
     if r.returncode != 0:

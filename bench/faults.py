@@ -31,7 +31,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "round-robin.toml"
-NCS = [sys.executable, "-m", "ncs.cli"]
+NCS = [sys.executable, "-m", "ncs"]  # what the `ncs` script runs
 SETTLE_S = 1.5  # after the scheduler process appears, before the fault
 END_S = 60.0  # a case that takes longer is reported as a hang
 NODES = {  # node -> the module in its command line, and its --loops if any

@@ -61,3 +61,51 @@ def test_on_a_terminal_the_bar_waits_for_the_first_progress(monkeypatch, capsys)
     bar.set(10)
     assert bar._bar is not None and bar._bar.n == 10
     bar.close()
+
+
+@pytest.mark.parametrize(
+    "argv,sub",
+    [
+        (["run", "s.toml"], "run"),
+        (["-v", "run", "s.toml"], "run"),
+        (["--version"], None),
+        (["-q", "simulate", "run.toml"], "simulate"),
+        ([], None),
+    ],
+)
+def test_the_console_script_finds_the_sub_command(argv, sub) -> None:
+    from ncs.entry import subcommand
+
+    assert subcommand(argv) == sub
+
+
+@pytest.mark.integration
+def test_ncs_run_from_the_console_script_quietly(tmp_path) -> None:
+    """The installed ``ncs`` (ncs.entry: the forkserver started before the command line is
+    imported) runs a real bus run; with -q it prints the result line and nothing else."""
+    out = tmp_path / "rr.mcap"
+    script = Path(sys.executable).with_name("ncs")
+    r = subprocess.run(
+        [
+            str(script),
+            "-q",
+            "run",
+            str(ROOT / "scenarios" / "round-robin.toml"),
+            "--ticks",
+            "6",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == ""
+    assert re.fullmatch(
+        r"ncs run: 6 ticks of 3 loops in [\d.]+ s \(start-up [\d.]+ s\), recorded \S+\n", r.stdout
+    )
+    from ncs.recording.reader import open_recording
+
+    assert open_recording(out).metadata()["recorder"]["count_check"] == "ok"

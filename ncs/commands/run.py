@@ -96,15 +96,16 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_run)
 
 
-def _started(scenario: sc.Scenario, kids, logdir: Path) -> None:
+def _started(scenario: sc.Scenario, kids, logdir: Path, quiet: bool = False) -> None:
     own = [k.name for k in kids if not k.external]
-    print(
-        f"ncs run: {len(scenario.loops)} loops, {len(own)} processes ({', '.join(own)}); "
-        f"logs in {logdir}",
-        file=sys.stderr,
-        flush=True,
-    )
-    for k in kids:
+    if not quiet:
+        print(
+            f"ncs run: {len(scenario.loops)} loops, {len(own)} processes ({', '.join(own)}); "
+            f"logs in {logdir}",
+            file=sys.stderr,
+            flush=True,
+        )
+    for k in kids:  # even with -q: the user has to act
         if k.external:
             print(
                 f"ncs run: waiting for {k.name}: start it (on any host that reaches the hub) "
@@ -167,7 +168,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             rerun=rerun,
             foxglove=args.foxglove,
             hub_mode=args.hub,
-            on_start=lambda kids, logdir: _started(scenario, kids, logdir),
+            on_start=lambda kids, logdir: _started(scenario, kids, logdir, args.quiet),
         )
     finally:
         signal.signal(signal.SIGTERM, previous)

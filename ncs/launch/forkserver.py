@@ -30,6 +30,7 @@ PRELOAD = [
     "ncs.recorder",
 ]
 _CONTEXT = None
+started_early_at: float | None = None  # time.monotonic() of start_early, if it ran
 
 
 def context():
@@ -109,3 +110,17 @@ class NodeProcess:
         if self._p.exitcode is None:
             raise subprocess.TimeoutExpired(self.args, timeout or 0)
         return self._p.exitcode
+
+
+def start_early() -> None:
+    """Start the server now: it spends ~0.4 s importing CasADi, NumPy and Zenoh, which it
+    can do while the calling process is still importing its own modules (``ncs run``
+    calls this before it imports the command line); the first node then forks at once.
+    Harmless if the command ends up starting no node: the server exits with this process."""
+    import time
+    from multiprocessing import forkserver
+
+    global started_early_at
+    started_early_at = time.monotonic()
+    context()
+    forkserver.ensure_running()

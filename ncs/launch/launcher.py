@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from bus.net import NetConfig, free_port, open_session
+from ncs.launch import forkserver
 from ncs.launch.forkserver import NodeProcess
 from ncs.launch.plan import Child, plan
 from ncs.progress import progress
@@ -202,7 +203,10 @@ def launch(
             _stop_all(own)
             watch.close()
     wall = time.monotonic() - t_start
-    startup = (watch.started_at - t_start) if watch.started_at else wall
+    # from the forkserver's start if ``ncs run`` started it early (ncs.entry): that is
+    # when this run's processes began to come up
+    t_up = min(t_start, forkserver.started_early_at or t_start)
+    startup = (watch.started_at - t_up) if watch.started_at else wall
     ticking = (watch.stop_ns - watch.start_ns) / 1e9 if watch.start_ns and watch.stop_ns else 0.0
     codes = {k.name: (k.proc.returncode if k.proc else -1) for k in own}
     if rc == EXIT_OK and not out.exists():

@@ -1,0 +1,5 @@
+"""``python -m ncs``: the ``ncs`` console script (:mod:`ncs.entry`)."""
+
+from ncs.entry import entry
+
+entry()
