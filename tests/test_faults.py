@@ -468,3 +468,34 @@ def test_sigint_ends_a_node_that_waits_for_the_others(tmp_path) -> None:
                 proc.kill()
             sub.undeclare()
     assert proc.returncode == 130, out
+
+
+def test_a_node_that_ignores_sigint_is_killed_and_named(monkeypatch) -> None:
+    """The launcher's stop: SIGINT, then SIGKILL after the grace, and it says whom it killed
+    (so that an interrupted run never claims a recording finalised that was cut short)."""
+    from types import SimpleNamespace
+
+    from ncs.launch import launcher
+
+    monkeypatch.setattr(launcher, "STOP_GRACE_S", 0.5)
+    code = (
+        "import signal, time; signal.signal(signal.SIGINT, {}); "
+        "print('up', flush=True); time.sleep(60)"
+    )
+    kids = []
+    for name, handler in (("stubborn", "signal.SIG_IGN"), ("polite", "signal.default_int_handler")):
+        proc = subprocess.Popen(
+            [sys.executable, "-c", code.format(handler)],
+            stdout=subprocess.PIPE,
+            start_new_session=True,  # a process group of its own, as the launcher's children
+            text=True,
+        )
+        assert proc.stdout.readline() == "up\n"  # its handler is in place
+        kids.append(SimpleNamespace(name=name, proc=proc))
+    try:
+        assert launcher._stop_all(kids) == ["stubborn"]
+    finally:
+        for k in kids:
+            k.proc.stdout.close()
+    assert kids[0].proc.returncode == -signal.SIGKILL
+    assert kids[1].proc.returncode != -signal.SIGKILL

@@ -197,8 +197,18 @@ def launch(
             rc, message = _supervise(own, timeout_s=timeout_s, out=out)
         except KeyboardInterrupt as exc:
             why = str(exc) or "Ctrl-C"
+            killed = _stop_all(own, first=("scheduler",))
             rc, message = EXIT_INTERRUPTED, f"interrupted ({why}): run stopped, recording finalised"
-            _stop_all(own, first=("scheduler",))
+            if killed:  # then the recording may be cut short: never claim otherwise
+                rc = EXIT_FAILED
+                message = (
+                    f"interrupted ({why}): {', '.join(killed)} did not stop within "
+                    f"{STOP_GRACE_S:g} s of SIGINT and {'was' if len(killed) == 1 else 'were'} "
+                    "killed; the recording "
+                    + ("is cut short" if "recorder" in killed else "may lack their last messages")
+                    + f". Last lines of {killed[0]}'s output:\n"
+                    + next(k for k in own if k.name == killed[0]).tail()
+                )
         finally:
             _stop_all(own)
             watch.close()
@@ -337,8 +347,10 @@ def _code(k: Child) -> str:
     return str(rc)
 
 
-def _stop_all(kids: list[Child], first: tuple[str, ...] = ()) -> None:
-    """SIGINT (in order: ``first``, then all), wait, then SIGKILL what is left."""
+def _stop_all(kids: list[Child], first: tuple[str, ...] = ()) -> list[str]:
+    """SIGINT (in order: ``first``, then all), wait, then SIGKILL what is left; the names
+    of those killed."""
+    killed: list[str] = []
     order = [k for k in kids if k.name in first] + [k for k in kids if k.name not in first]
     for k in order:
         if k.proc is not None and k.proc.poll() is None:
@@ -358,9 +370,11 @@ def _stop_all(kids: list[Child], first: tuple[str, ...] = ()) -> None:
         try:
             k.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            log.error("%s did not stop; killing it", k.name)
+            log.error("%s did not stop within %g s of SIGINT; killing it", k.name, STOP_GRACE_S)
+            killed.append(k.name)
             try:
                 os.killpg(k.proc.pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
             k.proc.wait(timeout=5)
+    return killed
