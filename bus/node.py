@@ -146,6 +146,8 @@ class Node:
         self.session = None
         self.context: RunContext | None = None  # set by the node's serve: validates input
         self.recording = role != "recorder"  # the recorder writes its own messages itself
+        self._signal: int | None = None  # the signal that asked us to stop
+        self._signal_logged = False
         self.records: RecordLog | None = None
         self._log_handler: RecordedLog | None = None
         # where the records of a node that keeps no record log go: (key, bytes, publish ns)
@@ -243,11 +245,22 @@ class Node:
         self.inbox.put(("__stop__", None))
 
     def _on_signal(self, signum: int, _frame: object) -> None:
+        # No logging in here: a log line goes into the record log (or the recorder's own
+        # writer), whose lock the interrupted code may hold, and the handler runs on the
+        # same thread: it waited for itself forever (the recorder hung after SIGINT in 2 of
+        # ~85 fault-test runs). The line is logged where the stop is taken (stop_exception).
         if self._stop.is_set():  # a second signal: no more waiting for anyone
-            log.warning("%s: second signal %d, exiting now", self.node, signum)
+            os.write(2, f"{self.node}: second signal {signum}, exiting now\n".encode())
             os._exit(130)
-        log.info("%s: signal %d, stopping", self.node, signum)
+        self._signal = signum
         self._request_stop()
+
+    def stop_exception(self) -> Stop:
+        """The Stop to raise, and the log line of the signal that asked for it (once)."""
+        if self._signal is not None and not self._signal_logged:
+            self._signal_logged = True
+            log.info("%s: signal %d, stopping", self.node, self._signal)
+        return Stop()
 
     @property
     def stopping(self) -> bool:
@@ -444,7 +457,7 @@ class Node:
             deadline = time.monotonic() + timeout_s
             while not ready.wait(POLL_S):
                 if self._stop.is_set():
-                    raise Stop()
+                    raise self.stop_exception()
                 if time.monotonic() > deadline:
                     missing = ", ".join(sorted(need - seen))
                     raise RunError(
@@ -552,7 +565,7 @@ class Node:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             if interruptible and self._stop.is_set():
-                raise Stop()
+                raise self.stop_exception()
             now = time.monotonic()
             left = None if deadline is None else max(0.0, deadline - now)
             if self._lost is not None:
@@ -568,7 +581,7 @@ class Node:
             head = item[0]
             if head == "__stop__":
                 if interruptible:
-                    raise Stop()
+                    raise self.stop_exception()
                 continue
             if head == "__protocol_error__":
                 self.protocol_error(*item[1])

@@ -291,7 +291,7 @@ class SchedulerRun:
         self.t = t
         self.clock.wait_until(self.clock.tick_start_ns(t), stop=self.node.stopping_event)
         if self.node.stopping:
-            raise Stop()
+            raise self.node.stop_exception()
         self.give_up(t - self.give_up_ticks)
         late, self.late = self.late, []
         for r, k in late:  # due where it arrived in time for, but not before what is applied

@@ -239,3 +239,45 @@ def test_node_logs_are_printed_and_removed_after_a_good_run_unless_kept(tmp_path
         if keep:
             assert {p.name for p in logdir.glob("*.log")} >= {"scheduler.log", "recorder.log"}
             assert f"logs kept in {logdir}" in r.stdout
+
+
+SIGNAL_WHILE_RECORDING = r"""
+import logging, os, signal
+from bus.net import NetConfig
+from bus.node import Node, Stop
+
+logging.basicConfig(level=logging.INFO, format="%(message)s")
+with Node(role="plant", name="x", run_id="sigtest", net=NetConfig()) as node:
+    lock = node.records.lock
+    # the moment that hung: the main thread inside the record log's lock (a publish, a log
+    # line) when the signal comes; the handler runs on this same thread
+    with lock:
+        os.kill(os.getpid(), signal.SIGINT)
+        for _ in range(1000):  # bytecodes: Python runs the handler between two of them
+            pass
+    try:
+        node.next(5.0)
+    except Stop:
+        print("stopped", flush=True)
+    logged = [r.payload for r in node.records._take()]
+    print("signal line recorded:", any(b"signal 2, stopping" in p for p in logged), flush=True)
+"""
+
+
+def test_a_signal_while_the_record_log_is_locked_stops_the_node_without_hanging():
+    """A node's signal handler once logged its "signal 2, stopping" line itself. The line
+    goes into the record log (the recorder's: into its MCAP writer), and when the signal
+    came while the main thread held that log's lock, the handler, on the same thread, waited
+    for the lock forever: the recorder hung after SIGINT in 2 of ~85 fault-test runs, was
+    SIGKILLed and its file lost its footer. Now the handler only asks to stop; the line is
+    logged, and recorded, where the stop is taken."""
+    r = subprocess.run(
+        [sys.executable, "-c", SIGNAL_WHILE_RECORDING],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,  # the old handler never returned: this is how long we wait to say so
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.splitlines() == ["stopped", "signal line recorded: True"], r.stdout
+    assert "signal 2, stopping" in r.stderr
