@@ -268,17 +268,26 @@ def _kill_mid_point(c: daskutil.Cluster, proc: subprocess.Popen) -> tuple[str, s
 LONG_POINTS = [SINGLE, "--period", "3..6", "--ticks", "12000", "--no-record", "--no-plot"]
 
 
+def _sweep_killing_a_worker(c, argv):
+    """``ncs sweep ARGV`` with one worker killed in the middle of a point: the process,
+    the victim, the point's label, and the sweep's output once it ended."""
+    proc = sweep_proc(argv)
+    try:
+        victim, label = _kill_mid_point(c, proc)
+        stdout, stderr = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return proc, victim, label, stdout, stderr
+
+
 @pytest.mark.integration
 def test_a_point_of_a_killed_worker_is_retried_on_another(tmp_path):
     with daskutil.cluster(tmp_path / "dask") as c:
-        proc = sweep_proc([*LONG_POINTS, "--json", "--out", tmp_path / "out", "--dask", c.address])
-        try:
-            victim, label = _kill_mid_point(c, proc)
-            stdout, stderr = proc.communicate(timeout=300)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
+        proc, victim, label, stdout, stderr = _sweep_killing_a_worker(
+            c, [*LONG_POINTS, "--json", "--out", tmp_path / "out", "--dask", c.address]
+        )
         assert proc.returncode == 0, stderr
         doc = json.loads(stdout)
         assert doc["failed"] == {} and len(doc["points"]) == 4
@@ -297,14 +306,9 @@ def test_a_point_of_a_killed_worker_is_retried_on_another(tmp_path):
 def test_when_retries_run_out_the_sweep_fails_naming_the_point(tmp_path):
     no_retry = {"DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "0"}
     with daskutil.cluster(tmp_path / "dask", scheduler_env=no_retry) as c:
-        proc = sweep_proc([*LONG_POINTS, "--out", tmp_path / "out", "--dask", c.address])
-        try:
-            victim, label = _kill_mid_point(c, proc)
-            stdout, stderr = proc.communicate(timeout=300)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
+        proc, victim, label, stdout, stderr = _sweep_killing_a_worker(
+            c, [*LONG_POINTS, "--out", tmp_path / "out", "--dask", c.address]
+        )
     assert proc.returncode == 1, stderr
     failed = [ln for ln in stdout.splitlines() if ln.startswith("point ")]
     assert f"point {label} failed: KilledWorker: " in stdout, stdout
