@@ -11,6 +11,7 @@ the viewer cannot render.
 from __future__ import annotations
 
 import io
+import time
 from pathlib import Path
 
 import numpy as np
@@ -104,3 +105,37 @@ def test_command_errors(recording, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main(["view", str(recording), "--png", str(tmp_path), "--size", "10x10"])
     assert exc.value.code == 2
+
+
+def _processes_with(arg: str) -> list[int]:
+    """Pids whose command line has ``arg`` as one of its arguments."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                argv = (d / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if arg.encode() in argv:
+                found.append(int(d.name))
+    return found
+
+
+def test_closing_the_headless_viewer_leaves_no_process():
+    """The ``rerun`` on PATH is a wrapper that starts the viewer binary as its child: closing
+    must end both (a TERM to the wrapper alone left two viewers running per test run)."""
+    from ncs.viz.render import HeadlessViewer
+
+    try:
+        viewer = HeadlessViewer(SIZE)
+    except RenderUnavailable as exc:
+        pytest.skip(f"no headless Rerun viewer here: {exc}")
+    port = str(viewer.port)
+    assert len(_processes_with(port)) >= 1
+    viewer.close()
+    # close() returns once the wrapper is reaped and the group was sent SIGKILL: a killed
+    # process is gone from /proc once its parent (init, for the orphan) reaps it
+    deadline = time.monotonic() + 10
+    while _processes_with(port) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _processes_with(port)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import re
+import signal
 import socket
 import subprocess
 import tempfile
@@ -145,14 +146,23 @@ class HeadlessViewer:
             raise
 
     def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
+        # the whole process group: the ``rerun`` on PATH is a Python wrapper that starts the
+        # viewer binary as its child, and a TERM to the wrapper alone left that viewer
+        # running (~400 MB and a steady trickle of CPU, two per test run of the renders)
+        self._signal_group(signal.SIGTERM)
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            self._signal_group(signal.SIGKILL)
+            self.proc.wait(5)
+        self._signal_group(signal.SIGKILL)  # a child that outlived the wrapper
         self._log.close()
+
+    def _signal_group(self, sig: int) -> None:
+        try:
+            os.killpg(self.proc.pid, sig)  # start_new_session: the group is the wrapper's pid
+        except (ProcessLookupError, PermissionError):
+            pass
 
     def __enter__(self) -> HeadlessViewer:
         return self
