@@ -142,8 +142,9 @@ def collect(scenario: sc.Scenario, ticks: int) -> tuple[list[dict], list[Call]]:
         ids[id(self)] = len(specs)
         specs.append(kw)
 
-    def rec_solve(self, xi, *, bound=math.inf, t=0, warm=None):
-        sol = solve(self, xi, bound=bound, t=t, warm=warm)
+    def rec_solve(self, xi, *, bound=math.inf, t=0, warm=None, deadline_ns=None):
+        # simulate has no deadline (None): the replays below solve without one too
+        sol = solve(self, xi, bound=bound, t=t, warm=warm, deadline_ns=deadline_ns)
         w = None if warm is None else np.array(warm, float)
         calls.append(
             Call(ids[id(self)], self.problem, np.array(xi, float), bound, t, w, sol.status)
