@@ -433,8 +433,15 @@ class Ocp:
                 return self._cut(iters, t_start)
             ev = self._evaluate(r, p, bound)
             # SQP may stall *at* the optimum short of tol_du ("search direction too small"):
-            # such a point is accepted only if it passes the primal feasibility check.
-            success = (bool(st["success"]) or st["return_status"] == _STALLED) and ev.feasible
+            # such a point is accepted only if it passes the primal feasibility check. For
+            # the soft problem every point of the box passes that check, so a stall there
+            # counts only where the contraction holds: SQP once stalled on a convex soft
+            # OCP-2_4 at V(x_H) = bound + 3.6 and called it INFEASIBLE_SOFT, where the
+            # minimiser has slack 0 (test_qcqp's soft property; IPOPT then finds it)
+            stalled = st["return_status"] == _STALLED and (
+                not self.soft or ev.slack >= -self._tol(bound)
+            )
+            success = (bool(st["success"]) or stalled) and ev.feasible
             if success:
                 break
         if not success:

@@ -16,7 +16,7 @@ import math
 import casadi as ca
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from controller_node.algorithms import loop_ocp
@@ -250,6 +250,9 @@ def test_random_models_match_ipopt_and_the_general_path(model, data, H, box):
 
 @QUICK
 @given(xi=STATES, scale=SCALES, H=HORIZONS, factor=FACTORS, box=BOXES)
+# drawn once in a whole-suite run: the general path's SQP stalled at V(x_H) = bound + 3.6
+# and reported INFEASIBLE_SOFT, where the minimiser has slack 0
+@example(xi=np.array([1.25, -0.3125, 0.0]), scale=0.1, H=4, factor=0.015625, box=3.0)
 def test_soft_problem_matches_ipopt(xi, scale, H, factor, box):
     """The exact-penalty solution: the penalised minimiser when it violates the bound,
     else the hard one; INFEASIBLE_SOFT exactly when the oracle's slack variable is > 0."""
