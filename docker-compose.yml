@@ -72,19 +72,22 @@ services:
     <<: *ncs
     command: ["python", "-m", "controller_node", "--scenario", "scenarios/round-robin.toml",
               "--run-id", "compose", "--mode", "client", "--connect", "tcp/router:7447",
-              "--loops", "loop-a", "--zenoh-config", "config/zenoh/client-wait.json5"]
+              "--loops", "loop-a", "--clock", "lockstep",
+              "--zenoh-config", "config/zenoh/client-wait.json5"]
 
   controller-loop-b:
     <<: *ncs
     command: ["python", "-m", "controller_node", "--scenario", "scenarios/round-robin.toml",
               "--run-id", "compose", "--mode", "client", "--connect", "tcp/router:7447",
-              "--loops", "loop-b", "--zenoh-config", "config/zenoh/client-wait.json5"]
+              "--loops", "loop-b", "--clock", "lockstep",
+              "--zenoh-config", "config/zenoh/client-wait.json5"]
 
   controller-loop-c:
     <<: *ncs
     command: ["python", "-m", "controller_node", "--scenario", "scenarios/round-robin.toml",
               "--run-id", "compose", "--mode", "client", "--connect", "tcp/router:7447",
-              "--loops", "loop-c", "--zenoh-config", "config/zenoh/client-wait.json5"]
+              "--loops", "loop-c", "--clock", "lockstep",
+              "--zenoh-config", "config/zenoh/client-wait.json5"]
 
   scheduler:
     <<: *ncs

@@ -50,8 +50,9 @@ class Decision:
 class Policy:
     """Base: OCPs built once per horizon in the constructor, plan kept for tails."""
 
-    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp", deadlines: bool = False) -> None:
         self.loop = loop
+        self.deadlines = deadlines  # real time: OCPs built with their deadline solvers
         self.model = compile_model(loop.model)
         self.V = make_V(loop)
         self.solver = solver
@@ -70,6 +71,7 @@ class Policy:
             soft=soft,
             name=name,
             solver=self.solver,
+            deadlines=self.deadlines,
             model=self.model,
             V=self.V,
         )
@@ -155,8 +157,8 @@ class Policy:
 class Algorithm1(Policy):
     """Contractive multi-step MPC: OCP-1 at block starts, the whole M-sequence sent."""
 
-    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
-        super().__init__(loop, solver=solver)
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp", deadlines: bool = False) -> None:
+        super().__init__(loop, solver=solver, deadlines=deadlines)
         self.ocp1 = self._ocp(loop.M, contraction=True, name="OCP-1")
 
     def on_grant(self, t: int, x: np.ndarray, *, deadline_ns: int | None = None) -> Decision:
@@ -168,8 +170,8 @@ class Algorithm1(Policy):
 class Algorithm2(Policy):
     """Contractive updated multi-step MPC: OCP-2_h on every grant inside a block."""
 
-    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
-        super().__init__(loop, solver=solver)
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp", deadlines: bool = False) -> None:
+        super().__init__(loop, solver=solver, deadlines=deadlines)
         M = loop.M
         self.ocps = {
             h: self._ocp(h, contraction=True, name="OCP-1" if h == M else f"OCP-2_{h}")
@@ -186,8 +188,8 @@ class Algorithm2(Policy):
 class Algorithm3(Policy):
     """Classic MPC: OCP-3 with horizon N on every grant, the whole horizon sent."""
 
-    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
-        super().__init__(loop, solver=solver)
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp", deadlines: bool = False) -> None:
+        super().__init__(loop, solver=solver, deadlines=deadlines)
         self.ocp3 = self._ocp(loop.N, contraction=False, name="OCP-3")
 
     def on_grant(self, t: int, x: np.ndarray, *, deadline_ns: int | None = None) -> Decision:
@@ -204,5 +206,6 @@ class Algorithm3(Policy):
         )
 
 
-def make_policy(loop: LoopSpec, *, solver: str = "sqp") -> Policy:
-    return {1: Algorithm1, 2: Algorithm2, 3: Algorithm3}[loop.algorithm](loop, solver=solver)
+def make_policy(loop: LoopSpec, *, solver: str = "sqp", deadlines: bool = False) -> Policy:
+    cls = {1: Algorithm1, 2: Algorithm2, 3: Algorithm3}[loop.algorithm]
+    return cls(loop, solver=solver, deadlines=deadlines)

@@ -24,9 +24,10 @@ from schemas.scenario import LoopSpec
 
 
 class ControllerLoop:
-    def __init__(self, loop: LoopSpec, *, solver: str = "sqp") -> None:
+    def __init__(self, loop: LoopSpec, *, solver: str = "sqp", deadlines: bool = False) -> None:
+        """``deadlines``: measurements will carry deadlines (a real-time run)."""
         self.loop = loop
-        self.policy = make_policy(loop, solver=solver)
+        self.policy = make_policy(loop, solver=solver, deadlines=deadlines)
 
     def on_measurement(self, meas: Measurement, stamp_ns: int) -> ControllerReply:
         deadline = None

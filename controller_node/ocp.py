@@ -47,8 +47,11 @@ solve), ``"qcqp-phase1"`` (infeasible, decided by its phase-1; ``u`` minimises
 
 Deadlines (real time). ``solve(..., deadline_ns=...)`` (a ``time.perf_counter_ns()``
 instant) never runs a solver past it: a solve that starts late is not started, and the
-general path's solvers (SQP, its phase-1, IPOPT) carry an iteration callback that stops
-them at the first iteration past the deadline. Either way the status is
+general path's solvers (SQP, its phase-1, IPOPT) then run with an iteration callback that
+stops them at the first iteration past the deadline. Solves without a deadline use twins of
+those solvers without it (a Python call per iteration costs a third of a small solve);
+``Ocp(deadlines=True)`` builds the timed ones up front instead, for a real-time
+controller. Either way the status is
 ``DEADLINE_CUT`` and ``u`` is NaN: the policy answers with its fallback. The condensed path
 is not interrupted once started (it finishes in tens of microseconds, bench/README.md).
 
@@ -151,6 +154,8 @@ class Ocp:
     ``solver``: "sqp" (default) or "ipopt" (reference). ``method`` (with "sqp"):
     "auto" (default), "nlp" (the general path always) or "sqp-ipopt" (the old path);
     see the module docstring. ``path`` says which one this problem takes.
+    ``deadlines``: its solves will have deadlines (real time); the solvers that stop at a
+    deadline are built now rather than at the first such solve.
     """
 
     def __init__(
@@ -171,6 +176,7 @@ class Ocp:
         solver: str = "sqp",
         name: str | None = None,
         method: str = "auto",
+        deadlines: bool = False,
     ) -> None:
         if H < 1:
             raise SolverError(f"horizon must be >= 1, got {H}")
@@ -184,6 +190,7 @@ class Ocp:
         self.problem = name or (f"OCP-2_{H}" if contraction else "OCP-3")
         self.solver_name = solver
         self.method = method
+        self.deadlines = deadlines  # solves will have deadlines (real time): timed solvers
         inf = math.inf
         u_min = np.full(m, -inf) if u_min is None else np.asarray(u_min, float)
         u_max = np.full(m, inf) if u_max is None else np.asarray(u_max, float)
@@ -194,6 +201,10 @@ class Ocp:
         self._bounds = (u_min, u_max, x_min, x_max)
         self._cq = None
         self._callbacks: list[ca.Callback] = []
+        self._solvers: dict[tuple[str, bool], NumericFunction] = {}
+        # the solvers built now and used without a deadline are those of `deadlines`: a
+        # real-time controller's first solve must not be the one that builds them
+        self._timed = deadlines
         if solver == "sqp" and method == "auto" and not self.state_bounds:
             self._cq = _condensed(g, V, n, m, H, u_min, u_max)
         if self._cq is not None:
@@ -203,9 +214,9 @@ class Ocp:
             # its solvers are built now, so that the first solve is not the slow one
             self._nlp  # noqa: B018
             if self.path != "ipopt":
-                self._sqp  # noqa: B018
+                self._solver("sqp")
                 if self.path == "nlp" and self.contraction and not self.soft:
-                    self._phase1  # noqa: B018
+                    self._solver("phase1")
 
     def solve(
         self, xi, *, bound: float = math.inf, t: int = 0, warm=None, deadline_ns: int | None = None
@@ -232,6 +243,7 @@ class Ocp:
             if sol is not None:
                 return sol
         self._deadline.arm(deadline_ns)
+        self._timed = deadline_ns is not None or self.deadlines
         try:
             return self._solve_nlp(np.concatenate([xi, [bound, float(t)]]), bound, warm, t_start)
         finally:
@@ -359,36 +371,33 @@ class Ocp:
             },
         }
 
-    @functools.cached_property
-    def _sqp(self) -> NumericFunction:
-        nlp = self._nlp
-        return NumericFunction(
-            ca.nlpsol(f"{nlp['tag']}_sqp", "sqpmethod", nlp["main"], self._opts(_SQP_OPTS, "main"))
-        )
+    def built_solvers(self) -> set[str]:
+        """The kinds of general-path solver built so far (``sqp``, ``phase1``, ``ipopt``)."""
+        return {kind for kind, _timed in self._solvers}
 
-    @functools.cached_property
-    def _ipopt(self) -> NumericFunction:
-        """Built on first use: the reference solver, and the fallback SQP rarely needs
-        (~3 ms to build and 3.4 MiB of RSS for the plugin)."""
-        nlp = self._nlp
-        return NumericFunction(
-            ca.nlpsol(f"{nlp['tag']}_ipopt", "ipopt", nlp["main"], self._opts(_IPOPT_OPTS, "main"))
-        )
-
-    @functools.cached_property
-    def _phase1(self) -> NumericFunction:
-        nlp = self._nlp
-        return NumericFunction(
-            ca.nlpsol(
-                f"{nlp['tag']}_phase1", "sqpmethod", nlp["phase1"], self._opts(_SQP_OPTS, "phase1")
-            )
-        )
+    def _solver(self, kind: str) -> NumericFunction:
+        """The ``sqp``, ``ipopt`` or ``phase1`` solver of this OCP, built on first use, with
+        the deadline's iteration callback only while a solve has a deadline (``_timed``):
+        the callback is a Python call per iteration, ~28 us, a third of a small nonlinear
+        solve, for nothing where there is no deadline. IPOPT is the reference solver, and
+        the fallback SQP rarely needs (~3 ms to build and 3.4 MiB of RSS for the plugin)."""
+        key = (kind, self._timed)
+        fn = self._solvers.get(key)
+        if fn is None:
+            nlp = self._nlp
+            which = "phase1" if kind == "phase1" else "main"
+            plugin, opts = ("ipopt", _IPOPT_OPTS) if kind == "ipopt" else ("sqpmethod", _SQP_OPTS)
+            if self._timed:
+                opts = self._with_deadline(opts, which)
+            name = f"{nlp['tag']}_{kind}{'_timed' if self._timed else ''}"
+            fn = self._solvers[key] = NumericFunction(ca.nlpsol(name, plugin, nlp[which], opts))
+        return fn
 
     @functools.cached_property
     def _deadline(self) -> _Deadline:
         return _Deadline()
 
-    def _opts(self, opts: dict, which: str) -> dict:
+    def _with_deadline(self, opts: dict, which: str) -> dict:
         """``opts`` with the iteration callback that enforces the deadline of a solve."""
         nlp = self._nlp[which]
         cb = _StopAtDeadline(
@@ -426,8 +435,8 @@ class Ocp:
         else:
             starts = [w0] if self.solver_name == "sqp" else []
         for w in starts:
-            r = self._sqp(w, p, self._lbw, self._ubw, self._lbg, self._ubg)
-            st = _stats(self._sqp)
+            r = self._solver("sqp")(w, p, self._lbw, self._ubw, self._lbg, self._ubg)
+            st = _stats(self._solver("sqp"))
             iters += int(st.get("iter_count", 0))
             if self._deadline.fired:
                 return self._cut(iters, t_start)
@@ -446,8 +455,8 @@ class Ocp:
                 break
         if not success:
             used = "ipopt" if self.solver_name == "ipopt" else "sqp+ipopt"
-            r = self._ipopt(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
-            st = _stats(self._ipopt)
+            r = self._solver("ipopt")(w0, p, self._lbw, self._ubw, self._lbg, self._ubg)
+            st = _stats(self._solver("ipopt"))
             iters += int(st.get("iter_count", 0))
             if self._deadline.fired:
                 return self._cut(iters, t_start)
@@ -485,8 +494,8 @@ class Ocp:
         nu = self.m * self.H
         if self._witness(w0[:nu], p, bound + tol):
             return [w0], 0
-        r = self._phase1(w0[:nu], p, self._lbw[:nu], self._ubw[:nu], *self._state_g())
-        st = _stats(self._phase1)
+        r = self._solver("phase1")(w0[:nu], p, self._lbw[:nu], self._ubw[:nu], *self._state_g())
+        st = _stats(self._solver("phase1"))
         iters = int(st.get("iter_count", 0))
         if self._deadline.fired:
             return self._cut(iters, t_start)
@@ -678,6 +687,7 @@ def loop_ocp(
     name: str,
     soft: bool = False,
     solver: str = "sqp",
+    deadlines: bool = False,
     model=None,
     V=None,
 ) -> Ocp:
@@ -699,4 +709,5 @@ def loop_ocp(
         penalty=loop.soft_penalty,
         solver=solver,
         name=name,
+        deadlines=deadlines,
     )

@@ -315,7 +315,7 @@ def test_no_shipped_scenario_solves_with_ipopt(path, monkeypatch):
     assert set(used) <= allowed, used
     linear = {lp.name for lp in scenario.loops if lp.model.is_linear}
     assert sum(n for (p, _), n in used.items() if p == "qcqp") > 0 or not linear
-    assert not [o.problem for o in built if "_ipopt" in o.__dict__]
+    assert not [o.problem for o in built if "ipopt" in o.built_solvers()]
 
 
 # ------------------------------------------------------------------ command line

@@ -128,7 +128,7 @@ def test_infeasibility_is_decided_by_the_phase1_least_squares(path):
     assert sol.slack == pytest.approx(-v_min, rel=1e-7)
     x2 = sol.x[-1]
     assert x2 @ P @ x2 == pytest.approx(v_min, rel=1e-7)
-    assert "_ipopt" not in ocp.__dict__  # never built
+    assert "ipopt" not in ocp.built_solvers()  # never built
     # just above the least V(x_2) the problem is feasible
     ok = ocp.solve(X0, bound=1.001 * v_min)
     assert ok.status == SolveStatus.OPTIMAL and ok.slack >= -1e-7
@@ -293,7 +293,7 @@ def test_nonlinear_infeasibility_is_decided_by_the_phase1_sqp():
     assert sol.status == SolveStatus.INFEASIBLE_TAIL and sol.solver == "sqp-phase1"
     np.testing.assert_allclose(sol.u, [[-1.0]], atol=1e-9)
     assert sol.slack == pytest.approx(0.5 * V_pend(xi) - v_min, rel=1e-9)
-    assert "_ipopt" not in ocp.__dict__
+    assert "ipopt" not in ocp.built_solvers()
 
 
 def test_nonlinear_feasible_solves_agree_with_ipopt():
@@ -313,17 +313,17 @@ def test_nonlinear_feasible_solves_agree_with_ipopt():
         if a.ok:
             np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-4)
             assert a.cost == pytest.approx(b.cost, rel=1e-8, abs=1e-10)
-    assert seen <= {"sqp", "sqp-phase1"} and "_ipopt" not in ocp.__dict__
+    assert seen <= {"sqp", "sqp-phase1"} and "ipopt" not in ocp.built_solvers()
 
 
 def test_a_start_that_meets_the_contraction_spares_the_phase1():
     ocp = pendulum_ocp(3)
     xi = np.array([-0.2, 0.3])
     first = ocp.solve(xi, bound=0.8 * V_pend(xi))
-    assert first.ok and "_phase1" in ocp.__dict__  # the cold start u = 0 was no witness
-    del ocp.__dict__["_phase1"]
+    assert first.ok and "phase1" in ocp.built_solvers()  # the cold start u = 0 was no witness
+    ocp._solvers.pop(("phase1", False))
     again = ocp.solve(xi, bound=0.8 * V_pend(xi), warm=first.u)
-    assert again.ok and "_phase1" not in ocp.__dict__
+    assert again.ok and "phase1" not in ocp.built_solvers()
     np.testing.assert_allclose(again.u, first.u, atol=1e-8)
 
 
@@ -415,4 +415,22 @@ def test_the_general_path_stops_at_the_first_iteration_past_its_deadline():
         cut = ocp.solve(xi, bound=bound, deadline_ns=time.perf_counter_ns() + 60 * 10**9)
         assert cut.status == SolveStatus.DEADLINE_CUT, (k, cut)
         assert len(readings) == k and cut.iterations < k <= full.iterations
-        assert "_ipopt" not in ocp.__dict__
+        assert "ipopt" not in ocp.built_solvers()
+
+
+def test_without_a_deadline_no_iteration_callback_runs():
+    """The deadline's callback is a Python call per iteration (a third of a small solve):
+    solves without a deadline use solvers without it, and give the same answer; a real-time
+    OCP (``deadlines=True``) has its timed solvers built before its first solve."""
+    xi = np.array([-0.2, 0.3])
+    bound = 0.8 * V_pend(xi)
+    ocp = pendulum_ocp(3)
+    readings = []
+    ocp._deadline.clock = lambda: readings.append(None) or 0
+    plain = ocp.solve(xi, bound=bound)
+    assert plain.ok and plain.iterations >= 1 and readings == []
+    timed = ocp.solve(xi, bound=bound, deadline_ns=time.perf_counter_ns() + 60 * 10**9)
+    assert timed.ok and len(readings) >= timed.iterations  # the timed twin, read per iteration
+    np.testing.assert_allclose(timed.u, plain.u, rtol=0, atol=1e-12)
+    rt = pendulum_ocp(3, deadlines=True)
+    assert {timed for _kind, timed in rt._solvers} == {True}

@@ -108,7 +108,10 @@ def plan(
         groups += [[n] for n in names if f"{role}/{n}" in ext]
         for g in groups:
             label = f"{role}/{g[0]}" if len(g) == 1 else f"{role}/all"
-            argv = _node_argv(module, extra=["--loops", ",".join(g), *wait], **common)
+            extra = ["--loops", ",".join(g), *wait]
+            if role == "controller":
+                extra += ["--clock", mode]
+            argv = _node_argv(module, extra=extra, **common)
             kids.append(Child(label, argv))
     sched = ["--ticks", str(ticks), "--clock", mode, *wait]
     if tick_period:
