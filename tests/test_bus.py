@@ -60,6 +60,16 @@ def scenario_file(tmp_path: Path, head: str, loops: list[dict], name="s.toml") -
     return p
 
 
+def slow_solves(text: str) -> str:
+    """A state box on the N = 60 loop of ``text``: its OCPs leave the condensed path (~0.05
+    ms a solve, faster than the plant's share of a 10 kHz tick, so the controller kept up
+    and skipped nothing in one CI run) for the general one, whose first SQP iteration
+    alone takes milliseconds, so that the controller is the one behind real time."""
+    box = "x_min = [-100.0, -100.0, -100.0]\nx_max = [100.0, 100.0, 100.0]\n"
+    assert "N = 60\n" in text
+    return text.replace("N = 60\n", "N = 60\n" + box, 1)
+
+
 def run(path: Path, out: Path, **kw):
     rep = launch(sc.load(path), out=out, timeout_s=120, **kw)
     assert rep.returncode == 0, rep.message
@@ -505,7 +515,7 @@ def test_a_controller_behind_real_time_skips_to_the_newest_measurement(tmp_path)
         f'[models.chain]\nkind = "linear"\nA = {chain}\nB = [[0.0], [0.0], [1.0]]\n'
     )
     path = scenario_file(tmp_path, head, [{"name": "fast", "alg": 3, "M": 3, "N": 60}])
-    path.write_text(path.read_text().replace('model = "reference"', 'model = "chain"'))
+    path.write_text(slow_solves(path.read_text().replace('model = "reference"', 'model = "chain"')))
     rep = run(path, tmp_path / "fast.mcap", mode="realtime", tick_period=0.0001)
     states = [m for _, m in messages(rep.out, "/loop/fast/state")]
     assert len(states) == 8000 and all(np.isfinite(s.x).all() for s in states)
@@ -548,7 +558,7 @@ def test_a_reply_that_does_not_come_within_a_second_is_a_miss_then_and_only_once
     )
     # a controller that cannot keep up (milliseconds per solve, see the test above)
     path = scenario_file(tmp_path, head, [{"name": "fast", "alg": 3, "M": 3, "N": 60}])
-    path.write_text(path.read_text().replace('model = "reference"', 'model = "chain"'))
+    path.write_text(slow_solves(path.read_text().replace('model = "reference"', 'model = "chain"')))
     rep = run(path, tmp_path / "giveup.mcap", mode="realtime", tick_period=period)
     events = [m for _, m in messages(rep.out, "/channel/event")]
     misses = [e for e in events if e.kind == ChannelEventKind.DEADLINE_MISS]
