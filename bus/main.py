@@ -27,6 +27,7 @@ def profiled(node: str):
         return
     import cProfile
 
+    os.makedirs(where, exist_ok=True)  # before the work, not after it: no profile lost
     prof = cProfile.Profile()
     prof.enable()
     try:

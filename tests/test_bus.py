@@ -743,6 +743,25 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
     assert finals and finals[-1].protocol_errors >= 1  # the controller rejected them too
 
 
+def test_ncs_profile_writes_a_profile_per_node_into_a_new_directory(tmp_path, monkeypatch):
+    """bench/README.md, "Profiling a run": the directory need not exist (it failed at the
+    end of every node with FileNotFoundError, after the work, and the run with it)."""
+    import pstats
+
+    where = tmp_path / "not" / "yet"
+    monkeypatch.setenv("NCS_PROFILE", str(where))
+    rep = run(ROOT / "scenarios" / "single-loop.toml", tmp_path / "s.mcap", ticks=20)
+    assert rep.returncode == 0, rep.message
+    profiles = sorted(p.name for p in where.iterdir())
+    assert profiles == [
+        "controller_reference.prof",
+        "plant_reference.prof",
+        "recorder.prof",
+        "scheduler.prof",
+    ], profiles
+    assert pstats.Stats(str(where / "plant_reference.prof")).total_calls > 0
+
+
 def test_a_diverging_loop_over_the_bus_is_reported_as_in_process(tmp_path):
     """The plant process logs the DIVERGED event of a loop whose state overflows, the run
     goes on to the end, and the recording is the in-process one (the controller fails at

@@ -202,6 +202,8 @@ def _resolved_file(scenario: sc.Scenario, logdir: Path) -> sc.Scenario:
 def _run_children(own: list[Child], logdir: Path, options: LaunchOptions, out: Path):
     """Start the launcher's own processes and supervise them: ``(exit code, message)``."""
     child_env = dict(options.env, NCS_PARENT_PID=str(os.getpid()))
+    if "NCS_PROFILE" in os.environ:  # now, not when the forkserver started (an earlier run)
+        child_env["NCS_PROFILE"] = os.environ["NCS_PROFILE"]
     try:
         for k in own:
             if any(c.proc is not None and c.proc.poll() not in (None, 0) for c in own):
