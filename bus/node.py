@@ -63,7 +63,7 @@ from schemas.messages import (
     decode,
     encode,
 )
-from schemas.validate import RunContext, decode_for
+from schemas.validate import RunContext, decode_for, loop_hosts
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +118,10 @@ class RecordedLog(logging.Handler):
             self._busy.on = False
 
 
+# batch kind -> the role that receives its messages, each process a loop or a group of them
+_BATCH_TO = {"advance": "plant", "measurement": "controller"}
+
+
 @dataclass(frozen=True, slots=True)
 class _Route:
     """How the samples of one subscription are decoded: one message of ``schema``, or a
@@ -162,6 +166,8 @@ class Node:
         self._batch: list[tuple[str, str, bytes]] | None = None  # (batch kind, key, bytes)
         self._batch_since = 0  # when the oldest message held in _batch was published
         self._batch_kind: dict[str, str | None] = {}  # key -> its batch kind (cache)
+        self._hosts: dict[str, dict[str, str]] = {}  # role -> loop -> its node (after join)
+        self._dest: dict[str, str] = {}  # key -> the node it goes to, "" if not known (cache)
         self._batch_filters: dict[str, EntryFilter] = {}
         self._ack: RecordAck | None = None
         self._log_handler: RecordedLog | None = None
@@ -263,9 +269,9 @@ class Node:
     @contextlib.contextmanager
     def batching(self):
         """Within this block, messages that can travel in a Batch (advances, measurements,
-        replies) are held, then sent as one put per kind: a lone message on its own key,
-        several in a ``Batch`` on ``ncs/<run>/batch/<kind>/<node>``. Counts and records stay
-        per message key."""
+        replies) are held, then sent as one put per kind and receiving process: a lone
+        message on its own key, several in a ``Batch`` on ``ncs/<run>/batch/<kind>/<node>``.
+        Counts and records stay per message key."""
         if self._batch is not None:  # nested: the outer block sends
             yield
             return
@@ -285,15 +291,31 @@ class Node:
         if not held or time.monotonic_ns() - self._batch_since < older_than_ns:
             return
         self._batch = []
-        by_kind: dict[str, list[tuple[str, bytes]]] = {}
+        by_dest: dict[tuple[str, str], list[tuple[str, bytes]]] = {}
         for kind, key, data in held:
-            by_kind.setdefault(kind, []).append((key, data))
-        for kind, items in by_kind.items():
+            dest = self._dest.get(key)
+            if dest is None:
+                dest = self._dest[key] = self._destination(kind, key)
+            by_dest.setdefault((kind, dest), []).append((key, data))
+        for (kind, _), items in by_dest.items():
             if len(items) == 1:
                 self.put(*items[0])
             else:
                 batch = Batch(entries=tuple(BatchEntry(key=k, payload=d) for k, d in items))
                 self.put(keys.batch(self.run_id, kind, self.node), encode(batch))
+
+    def _destination(self, kind: str, key: str) -> str:
+        """The node a message of batch ``kind`` on ``key`` goes to: a Batch holds the entries
+        for one process only, so that no process wakes for a batch with nothing for it ("" if
+        not known: one batch, as for replies, which all go to the scheduler)."""
+        role = _BATCH_TO.get(kind)
+        if role is None or not self._hosts:
+            return ""
+        try:
+            loop = keys.parse(key)[2]
+        except ProtocolError:
+            return ""
+        return self._hosts[role].get(loop or "", "")
 
     def status(self, state: NodeState, detail: str = "", *, tick: int = 0) -> None:
         """Publish this node's NodeStatus (also recorded) with its counts so far; READY and
@@ -368,6 +390,9 @@ class Node:
         alive here, then declare them ready (:mod:`bus.membership`). Subscribe before."""
         timeout_s = self.ready_timeout_s if timeout_s is None else timeout_s
         self.members.join(scenario, names or [self.node], timeout_s, self.check_stop, self._take)
+        ctx = RunContext.of(scenario, run_id=self.run_id)
+        self._hosts = {r: loop_hosts(ctx, self.members.joined, r) for r in set(_BATCH_TO.values())}
+        self._dest.clear()
 
     def watch(self, needed: Iterable[str] = ()) -> None:
         """Follow the run's liveliness tokens: :meth:`next` keeps :attr:`alive` and raises

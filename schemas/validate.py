@@ -202,6 +202,19 @@ def node_loops(ctx: RunContext, node: str) -> set[str] | None:
     return None
 
 
+def loop_hosts(ctx: RunContext, tokens: set[str] | frozenset[str], role: str) -> dict[str, str]:
+    """loop -> the node of ``role`` that hosts it, as the run's liveliness ``tokens`` show:
+    a ``<role>/group-<first>-<last>`` process for the loops between, else the loop's own node
+    (``plant/loop-a``, the one name a process hosting one loop has; a process of another name
+    hosting several loops is taken for one per loop)."""
+    hosts = {name: f"{role}/{name}" for name in ctx.loops}
+    for token in sorted(tokens):
+        if token.partition("/")[0] == role and token.removeprefix(role + "/") not in ctx.loops:
+            for name in node_loops(ctx, token) or ():
+                hosts[name] = token
+    return hosts
+
+
 def may_record(ctx: RunContext, node: str, loops: set[str], key: str) -> str | None:
     """Why ``node`` (speaking for ``loops``) may not record a message on ``key``, or None if
     it may: its own status and log lines, channel events, the messages of its role for its

@@ -743,6 +743,52 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
     assert finals and finals[-1].protocol_errors >= 1  # the controller rejected them too
 
 
+def test_a_process_hosting_one_loop_never_wakes_for_a_batch(tmp_path):
+    """Without --group each plant and controller hosts one loop, so a Batch would wake every
+    process of its kind for one entry each: the scheduler sends the advances of loops that
+    move at once one per key instead (paper.toml: six loops at every tick; before, it sent
+    them in batches, 407 in 300 ticks). An observer sees the advances and not one batch;
+    the recording is simulate's."""
+    from schemas.messages import Batch, decode
+
+    port, run_id = free_port(), keys.new_run_id()
+    path = ROOT / "scenarios" / "paper.toml"
+    batches: list[int] = []
+    advances = Counter()
+    done = threading.Event()
+
+    def observe() -> None:
+        with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+            subs = [
+                s.declare_subscriber(
+                    f"ncs/{run_id}/batch/**",
+                    lambda smp: batches.append(len(decode(Batch, smp.payload.to_bytes()).entries)),
+                ),
+                s.declare_subscriber(
+                    keys.every_loop(run_id, "advance"),
+                    lambda smp: advances.update([str(smp.key_expr)]),
+                ),
+            ]
+            done.wait(120)
+            for sub in subs:
+                sub.undeclare()
+
+    th = threading.Thread(target=observe, daemon=True)
+    th.start()
+    try:
+        rep = bus_run(
+            path, tmp_path / "p.mcap", settings={"run.ticks": 100}, port=port, run_id=run_id,
+            timeout_s=120, sealed=False,
+        )  # fmt: skip
+    finally:
+        done.set()
+        th.join(10)
+    assert rep.returncode == 0, rep.message
+    assert export_csv(rep.out) == simulate_csv(path, 100)
+    assert len(advances) == 6 and min(advances.values()) >= 90  # it saw the loops move
+    assert batches == []
+
+
 def test_ncs_profile_writes_a_profile_per_node_into_a_new_directory(tmp_path, monkeypatch):
     """bench/README.md, "Profiling a run": the directory need not exist (it failed at the
     end of every node with FileNotFoundError, after the work, and the run with it)."""

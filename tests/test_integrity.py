@@ -30,7 +30,7 @@ from schemas import keys
 from schemas import messages as m
 from schemas import scenario as sc
 from schemas.errors import ProtocolError
-from schemas.validate import RunContext, decode_for
+from schemas.validate import RunContext, decode_for, loop_hosts
 
 RR = ROOT / "scenarios" / "round-robin.toml"
 RUN = "r20261216000000-abcdef"
@@ -87,6 +87,27 @@ def test_a_valid_message_of_another_loop_is_rejected() -> None:
         decode_for(CTX, keys.measurement(RUN, "loop-b"), m.encode(late))
     with pytest.raises(ProtocolError, match="not a key of run"):
         decode_for(CTX, keys.measurement("other", "loop-b"), m.encode(meas))
+
+
+def test_a_batch_goes_to_one_process_the_hosts_its_tokens_show() -> None:
+    """The loops of round-robin.toml (indices 0-2) as the liveliness tokens show their hosts:
+    one process per loop, a group of all, a group of two beside a lone loop, and a process
+    of another name (a foreign plant hosting two loops), taken for one per loop."""
+    one = {"plant/loop-a", "plant/loop-b", "plant/loop-c", "ready/plant/loop-a", "scheduler"}
+    assert loop_hosts(CTX, one, "plant") == {
+        n: f"plant/{n}" for n in ("loop-a", "loop-b", "loop-c")
+    }
+    grouped = {"plant/group-0-2", *one, "controller/loop-a"}
+    assert set(loop_hosts(CTX, grouped, "plant").values()) == {"plant/group-0-2"}
+    assert loop_hosts(CTX, grouped, "controller")["loop-a"] == "controller/loop-a"
+    two = loop_hosts(CTX, {"controller/group-1-2", "controller/loop-a"}, "controller")
+    assert two == {
+        "loop-a": "controller/loop-a",
+        "loop-b": "controller/group-1-2",
+        "loop-c": "controller/group-1-2",
+    }
+    foreign = loop_hosts(CTX, {"plant/bench-rig", "plant/loop-a", "plant/loop-b"}, "plant")
+    assert foreign["loop-a"] == "plant/loop-a" and foreign["loop-b"] == "plant/loop-b"
 
 
 @pytest.mark.integration
