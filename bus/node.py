@@ -166,7 +166,9 @@ class Node:
         self._batch: list[tuple[str, str, bytes]] | None = None  # (batch kind, key, bytes)
         self._batch_since = 0  # when the oldest message held in _batch was published
         self._batch_kind: dict[str, str | None] = {}  # key -> its batch kind (cache)
-        self._hosts: dict[str, dict[str, str]] = {}  # role -> loop -> its node (after join)
+        self._run_ctx: RunContext | None = None  # the run's loops, once joining
+        self._hosts: dict[str, dict[str, str]] = {}  # role -> loop -> the node hosting it
+        self._hosts_from = 0  # how many tokens _hosts was learnt from
         self._dest: dict[str, str] = {}  # key -> the node it goes to, "" if not known (cache)
         self._batch_filters: dict[str, EntryFilter] = {}
         self._ack: RecordAck | None = None
@@ -291,6 +293,7 @@ class Node:
         if not held or time.monotonic_ns() - self._batch_since < older_than_ns:
             return
         self._batch = []
+        self._learn_hosts()
         by_dest: dict[tuple[str, str], list[tuple[str, bytes]]] = {}
         for kind, key, data in held:
             dest = self._dest.get(key)
@@ -309,13 +312,25 @@ class Node:
         for one process only, so that no process wakes for a batch with nothing for it ("" if
         not known: one batch, as for replies, which all go to the scheduler)."""
         role = _BATCH_TO.get(kind)
-        if role is None or not self._hosts:
+        if role is None or self._run_ctx is None:
             return ""
         try:
             loop = keys.parse(key)[2]
         except ProtocolError:
             return ""
         return self._hosts[role].get(loop or "", "")
+
+    def _learn_hosts(self) -> None:
+        """Which process hosts which loop, from every token seen so far (once more when more
+        came: a process's name token may arrive after the tokens of its loops)."""
+        members = self.members
+        n = len(members.joined) + len(members.alive)
+        if self._run_ctx is None or n == self._hosts_from:
+            return
+        self._hosts_from = n
+        seen = members.joined | members.alive
+        self._hosts = {r: loop_hosts(self._run_ctx, seen, r) for r in set(_BATCH_TO.values())}
+        self._dest.clear()
 
     def status(self, state: NodeState, detail: str = "", *, tick: int = 0) -> None:
         """Publish this node's NodeStatus (also recorded) with its counts so far; READY and
@@ -389,10 +404,11 @@ class Node:
         """Declare ``names`` (default: this node) alive, wait until every node of the run is
         alive here, then declare them ready (:mod:`bus.membership`). Subscribe before."""
         timeout_s = self.ready_timeout_s if timeout_s is None else timeout_s
-        self.members.join(scenario, names or [self.node], timeout_s, self.check_stop, self._take)
-        ctx = RunContext.of(scenario, run_id=self.run_id)
-        self._hosts = {r: loop_hosts(ctx, self.members.joined, r) for r in set(_BATCH_TO.values())}
-        self._dest.clear()
+        names = names or [self.node]
+        if self.node not in names:  # a process hosting several loops: its own name too
+            self.members.token(self.node)
+        self._run_ctx = RunContext.of(scenario, run_id=self.run_id)
+        self.members.join(scenario, names, timeout_s, self.check_stop, self._take)
 
     def watch(self, needed: Iterable[str] = ()) -> None:
         """Follow the run's liveliness tokens: :meth:`next` keeps :attr:`alive` and raises

@@ -668,18 +668,26 @@ def test_a_plant_applies_the_ticks_a_runstop_overtook(tmp_path):
     assert done and done[-1].published[k_state] == 3
 
 
+def _most_entries(seen: Counter, key: str, data: bytes) -> None:
+    """Keep in ``seen`` the most entries a batch of its kind (``.../batch/<kind>/...``) had."""
+    from schemas.messages import Batch, decode
+
+    kind = key.split("/batch/")[1].split("/")[0]
+    seen[kind] = max(seen[kind], len(decode(Batch, data).entries))
+
+
 def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_path):
     """--group: a process hosting several loops sends the messages of one kind at a tick as
     one Batch; the recording is the same as with one put each (export = simulate, counts
     hold, no batch topic). Bad batches (garbage, an entry of another kind: a smuggled
     RunStop, a garbled entry) are protocol errors, kept raw on ``<batch key>/_invalid``
     (the run left open, ``sealed=False``, so that the intruder reaches it)."""
-    from schemas.messages import Batch, BatchEntry, decode, encode
+    from schemas.messages import Batch, BatchEntry, encode
 
     port, run_id = free_port(), keys.new_run_id()
     path = ROOT / "scenarios" / "round-robin.toml"
     done = threading.Event()
-    seen: list[int] = []  # entries per batch this observer saw
+    seen: Counter[str] = Counter()  # batch kind -> the most entries in one batch seen
     k_smuggle = keys.batch(run_id, "reply", "controller/intruder")
     k_garbage = keys.batch(run_id, "measurement", "plant/intruder")
     smuggled = encode(
@@ -701,7 +709,7 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
             sub = s.declare_subscriber(
                 f"ncs/{run_id}/batch/**",
                 lambda smp: (
-                    seen.append(len(decode(Batch, smp.payload.to_bytes()).entries))
+                    _most_entries(seen, str(smp.key_expr), smp.payload.to_bytes())
                     if "intruder" not in str(smp.key_expr)
                     else None
                 ),
@@ -734,7 +742,8 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
     assert not [t for t in counts if "/batch/" in t and not t.endswith("/_invalid")]
     assert counts.get(keys.topic(k_smuggle) + "/_invalid", 0) >= 1
     assert counts.get(keys.topic(k_garbage) + "/_invalid", 0) >= 2
-    assert seen and max(seen) == 3  # the three loops' first advances went as one put
+    # the three loops' advances, measurements and replies each went as one put
+    assert seen == {"advance": 3, "measurement": 3, "reply": 3}, seen
     finals = [
         m
         for _, m in messages(rep.out)
