@@ -119,6 +119,12 @@ class Node:
         conf.insert_json5("listen/endpoints", json.dumps(["tcp/127.0.0.1:0"]))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("transport/shared_memory/enabled", "false")
+        # of two peers that learn of each other only one connects: with a login, Zenoh refuses
+        # a second transport between the same two peers, and the pair may end up with none
+        conf.insert_json5(
+            "scouting/gossip/autoconnect_strategy",
+            json.dumps({"peer": {"to_router": "always", "to_peer": "greater-zid"}}),
+        )
         if args.credentials:  # the run's login (docs/protocol.md, "Joining a run")
             with open(args.credentials, encoding="utf-8") as f:
                 conf.insert_json5("transport/auth/usrpwd", f.read())
@@ -128,6 +134,7 @@ class Node:
         self.records: list = []
         self.seq = 0
         self.lock = threading.Lock()
+        self.sending = threading.Lock()  # record batches leave one at a time, in seq order
         self.ack = threading.Event()
         self.keep = []
 
@@ -145,16 +152,21 @@ class Node:
             )  # fmt: skip
         return data
 
+    def put(self, key: str, data: bytes) -> None:
+        # BLOCK: a full queue slows the plant down; the default, DROP, would lose the message
+        self.session.put(key, data, congestion_control=zenoh.CongestionControl.BLOCK)
+
     def publish(self, key: str, msg) -> None:
-        self.session.put(key, self.log(key, msg))
+        self.put(key, self.log(key, msg))
 
     def flush(self) -> None:
-        with self.lock:
-            records, self.records = self.records, []
-            seq, self.seq = self.seq, self.seq + (1 if records else 0)
-        if records:
-            batch = pb.RecordBatch(node=self.node, seq=seq, records=records)
-            self.session.put(self.key("record", self.node), batch.SerializeToString())
+        with self.sending:  # the flusher thread and the final flush: never seq 7 before 6
+            with self.lock:
+                records, self.records = self.records, []
+                seq, self.seq = self.seq, self.seq + (1 if records else 0)
+            if records:
+                batch = pb.RecordBatch(node=self.node, seq=seq, records=records)
+                self.put(self.key("record", self.node), batch.SerializeToString())
 
     def flusher(self, stop: threading.Event) -> None:
         while not stop.wait(0.02):
@@ -236,7 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     for t in tokens:
         node.keep.append(node.session.liveliness().declare_token(node.key("alive", "ready", t)))
     stop_flush = threading.Event()
-    threading.Thread(target=node.flusher, args=(stop_flush,), daemon=True).start()
+    flusher = threading.Thread(target=node.flusher, args=(stop_flush,), daemon=True)
+    flusher.start()
     node.status(1, "loops=" + ",".join(lp.name for lp in loops.values()))  # READY
 
     held: dict[int, dict[int, object]] = {i: {} for i in loops}
@@ -277,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
                 node.publish(node.key("loop", lp.name, "measurement"), meas)
     # the end: final status, the last records, the recorder's ack
     stop_flush.set()
+    flusher.join()
     node.status(3, f"stopped at t={min(lp.pos for lp in loops.values())}")  # DONE
     node.flush()
     acked = node.ack.wait(10.0)
