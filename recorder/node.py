@@ -152,6 +152,7 @@ class RecorderRun:
             f"{total} messages recorded; count check {'ok' if complete else 'FAILED'}"
             + (f"; {_cannot_write(self.out, error)}" if error else ""),
         )
+        self.node.finished = True  # that was the final status: no other after the close
         try:
             self.writer.close()
         except OSError as exc:

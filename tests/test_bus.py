@@ -817,6 +817,43 @@ def test_ncs_profile_writes_a_profile_per_node_into_a_new_directory(tmp_path, mo
     assert pstats.Stats(str(where / "plant_reference.prof")).total_calls > 0
 
 
+def test_a_failed_count_check_ends_the_recorder_with_one_final_status(tmp_path):
+    """An outsider in a run left open forges a record batch of plant/loop-a far ahead in
+    its numbering: the recorder sees batches lost, fails the count check and says so in its
+    final status, once. Before, it then tried to record a second FAILED status after it had
+    closed the file, and its log ended in "write to a closed recording" (seen with the
+    example plant, whose record batches could leave out of order)."""
+    from schemas.messages import RecordBatch, encode
+
+    port, run_id = free_port(), keys.new_run_id()
+    forged = encode(RecordBatch(node="plant/loop-a", seq=10**6, records=()))
+
+    def forge() -> None:
+        with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
+            started = threading.Event()
+            sub = s.declare_subscriber(keys.run_start(run_id), lambda _smp: started.set())
+            if started.wait(120):
+                s.put(keys.record(run_id, "plant/loop-a"), forged)
+            sub.undeclare()
+
+    th = threading.Thread(target=forge, daemon=True)
+    th.start()
+    rep = bus_run(
+        ROOT / "scenarios" / "round-robin.toml", tmp_path / "f.mcap", settings={"run.ticks": 200},
+        port=port, run_id=run_id, timeout_s=120, sealed=False,
+    )  # fmt: skip
+    th.join(10)
+    assert rep.returncode != 0 and "record batches lost" in rep.message, rep.message
+    log = (rep.logdir / "recorder.log").read_text()
+    assert "Traceback" not in log and "closed recording" not in log, log
+    finals = [
+        m
+        for _, m in messages(rep.out, "/node/recorder")
+        if m.state in (NodeState.DONE, NodeState.FAILED)
+    ]
+    assert [f.state for f in finals] == [NodeState.FAILED], finals
+
+
 def test_a_diverging_loop_over_the_bus_is_reported_as_in_process(tmp_path):
     """The plant process logs the DIVERGED event of a loop whose state overflows, the run
     goes on to the end, and the recording is the in-process one (the controller fails at
