@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import subprocess
 import sys
+import threading
 from collections import Counter, defaultdict
 from pathlib import Path
 
@@ -72,6 +73,20 @@ def bus_run(scenario, out: Path, *, settings=None, run_id=None, on_start=None, *
     return launch(
         scenario, out=out, run_id=run_id, options=LaunchOptions(**options), on_start=on_start
     )
+
+
+def bus_run_beside(beside, scenario, out: Path, **kw):
+    """``bus_run(scenario, out, **kw)`` with ``beside(done)`` in a thread of its own for the
+    length of the run (an observer, an outsider): ``done`` is set once the run has ended, and
+    the thread gets 10 s to leave."""
+    done = threading.Event()
+    th = threading.Thread(target=beside, args=(done,), daemon=True)
+    th.start()
+    try:
+        return bus_run(scenario, out, **kw)
+    finally:
+        done.set()
+        th.join(10)
 
 
 def intact_counts(path: Path, chunks: list | None = None) -> Counter[str]:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from busutil import ROOT, bus_run, by_loop, export_csv, messages, simulate_csv
+from busutil import ROOT, bus_run, bus_run_beside, by_loop, export_csv, messages, simulate_csv
 
 from bus.net import NetConfig, free_port, open_session
 from ncs.analysis.report import inspect_recording
@@ -284,9 +284,8 @@ def test_garbled_payload_rejected_counted_and_run_goes_on(tmp_path):
     port = free_port()
     run_id = keys.new_run_id()
     path = ROOT / "scenarios" / "round-robin.toml"
-    done = threading.Event()
 
-    def garble() -> None:
+    def garble(done: threading.Event) -> None:
         # Peers do not route for each other: what this peer puts reaches a node only once
         # gossip has linked the two directly, so it keeps putting until the run is over.
         with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
@@ -295,21 +294,10 @@ def test_garbled_payload_rejected_counted_and_run_goes_on(tmp_path):
                 s.put(keys.measurement(run_id, "loop-b"), b"\xff\x00garbage\x13")
                 time.sleep(0.02)
 
-    th = threading.Thread(target=garble, daemon=True)
-    th.start()
-    try:
-        rep = bus_run(
-            path,
-            tmp_path / "g.mcap",
-            settings={"run.ticks": 600},
-            port=port,
-            run_id=run_id,
-            timeout_s=120,
-            sealed=False,
-        )
-    finally:
-        done.set()
-        th.join(10)
+    rep = bus_run_beside(
+        garble, path, tmp_path / "g.mcap", settings={"run.ticks": 600}, port=port,
+        run_id=run_id, timeout_s=120, sealed=False,
+    )  # fmt: skip
     assert rep.returncode == 0, rep.message
     assert rep.ticks_seen == 600
     msgs = messages(rep.out)
@@ -686,7 +674,6 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
 
     port, run_id = free_port(), keys.new_run_id()
     path = ROOT / "scenarios" / "round-robin.toml"
-    done = threading.Event()
     seen: Counter[str] = Counter()  # batch kind -> the most entries in one batch seen
     k_smuggle = keys.batch(run_id, "reply", "controller/intruder")
     k_garbage = keys.batch(run_id, "measurement", "plant/intruder")
@@ -704,7 +691,7 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
         Batch(entries=(BatchEntry(key=keys.measurement(run_id, "loop-b"), payload=b"\xff\x00"),))
     )
 
-    def observe_and_garble() -> None:
+    def observe_and_garble(done: threading.Event) -> None:
         with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
             sub = s.declare_subscriber(
                 f"ncs/{run_id}/batch/**",
@@ -722,16 +709,10 @@ def test_grouped_run_sends_batches_and_records_each_message_on_its_own_key(tmp_p
                 time.sleep(0.02)
             sub.undeclare()
 
-    th = threading.Thread(target=observe_and_garble, daemon=True)
-    th.start()
-    try:
-        rep = bus_run(
-            path, tmp_path / "g.mcap", settings={"run.ticks": 300}, port=port, run_id=run_id,
-            group=True, timeout_s=120, sealed=False,
-        )  # fmt: skip
-    finally:
-        done.set()
-        th.join(10)
+    rep = bus_run_beside(
+        observe_and_garble, path, tmp_path / "g.mcap", settings={"run.ticks": 300}, port=port,
+        run_id=run_id, group=True, timeout_s=120, sealed=False,
+    )  # fmt: skip
     assert rep.returncode == 0, rep.message
     assert export_csv(rep.out) == simulate_csv(path, 300)
     rec = open_recording(rep.out)
@@ -764,9 +745,8 @@ def test_a_process_hosting_one_loop_never_wakes_for_a_batch(tmp_path):
     path = ROOT / "scenarios" / "paper.toml"
     batches: list[int] = []
     advances = Counter()
-    done = threading.Event()
 
-    def observe() -> None:
+    def observe(done: threading.Event) -> None:
         with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
             subs = [
                 s.declare_subscriber(
@@ -782,16 +762,10 @@ def test_a_process_hosting_one_loop_never_wakes_for_a_batch(tmp_path):
             for sub in subs:
                 sub.undeclare()
 
-    th = threading.Thread(target=observe, daemon=True)
-    th.start()
-    try:
-        rep = bus_run(
-            path, tmp_path / "p.mcap", settings={"run.ticks": 100}, port=port, run_id=run_id,
-            timeout_s=120, sealed=False,
-        )  # fmt: skip
-    finally:
-        done.set()
-        th.join(10)
+    rep = bus_run_beside(
+        observe, path, tmp_path / "p.mcap", settings={"run.ticks": 100}, port=port,
+        run_id=run_id, timeout_s=120, sealed=False,
+    )  # fmt: skip
     assert rep.returncode == 0, rep.message
     assert export_csv(rep.out) == simulate_csv(path, 100)
     assert len(advances) == 6 and min(advances.values()) >= 90  # it saw the loops move
@@ -828,21 +802,20 @@ def test_a_failed_count_check_ends_the_recorder_with_one_final_status(tmp_path):
     port, run_id = free_port(), keys.new_run_id()
     forged = encode(RecordBatch(node="plant/loop-a", seq=10**6, records=()))
 
-    def forge() -> None:
+    def forge(done: threading.Event) -> None:
         with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
             started = threading.Event()
             sub = s.declare_subscriber(keys.run_start(run_id), lambda _smp: started.set())
-            if started.wait(120):
+            while not (started.wait(0.05) or done.is_set()):
+                pass
+            if started.is_set():
                 s.put(keys.record(run_id, "plant/loop-a"), forged)
             sub.undeclare()
 
-    th = threading.Thread(target=forge, daemon=True)
-    th.start()
-    rep = bus_run(
-        ROOT / "scenarios" / "round-robin.toml", tmp_path / "f.mcap", settings={"run.ticks": 200},
-        port=port, run_id=run_id, timeout_s=120, sealed=False,
+    rep = bus_run_beside(
+        forge, ROOT / "scenarios" / "round-robin.toml", tmp_path / "f.mcap",
+        settings={"run.ticks": 200}, port=port, run_id=run_id, timeout_s=120, sealed=False,
     )  # fmt: skip
-    th.join(10)
     assert rep.returncode != 0 and "record batches lost" in rep.message, rep.message
     log = (rep.logdir / "recorder.log").read_text()
     assert "Traceback" not in log and "closed recording" not in log, log
