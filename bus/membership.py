@@ -44,7 +44,6 @@ class Membership:
     def __init__(self, session: Any, run_id: str, node: str, inbox: Inbox) -> None:
         self.session, self.run_id, self.node, self.inbox = session, run_id, node, inbox
         self.alive: set[str] = set()  # tokens seen (after watch)
-        self.joined: frozenset[str] = frozenset()  # the tokens join saw, every node's
         self.recorder_alive = True
         self._needed: set[str] = set()
         self._lost: tuple[str, float] | None = None  # (node, when it counts as lost)
@@ -98,7 +97,6 @@ class Membership:
                 wait(min(0.05, max(0.0, deadline - time.monotonic())))
         finally:
             sub.undeclare()
-        self.joined = frozenset(seen)
         for n in names:
             self.token(READY_PREFIX + n)
 

@@ -166,7 +166,6 @@ class Node:
         self._batch: list[tuple[str, str, bytes]] | None = None  # (batch kind, key, bytes)
         self._batch_since = 0  # when the oldest message held in _batch was published
         self._batch_kind: dict[str, str | None] = {}  # key -> its batch kind (cache)
-        self._run_ctx: RunContext | None = None  # the run's loops, once joining
         self._hosts: dict[str, dict[str, str]] = {}  # role -> loop -> the node hosting it
         self._hosts_from = 0  # how many tokens _hosts was learnt from
         self._dest: dict[str, str] = {}  # key -> the node it goes to, "" if not known (cache)
@@ -312,24 +311,22 @@ class Node:
         for one process only, so that no process wakes for a batch with nothing for it ("" if
         not known: one batch, as for replies, which all go to the scheduler)."""
         role = _BATCH_TO.get(kind)
-        if role is None or self._run_ctx is None:
+        if role is None:
             return ""
         try:
             loop = keys.parse(key)[2]
         except ProtocolError:
             return ""
-        return self._hosts[role].get(loop or "", "")
+        return self._hosts.get(role, {}).get(loop or "", "")
 
     def _learn_hosts(self) -> None:
-        """Which process hosts which loop, from every token seen so far (once more when more
-        came: a process's name token may arrive after the tokens of its loops)."""
-        members = self.members
-        n = len(members.joined) + len(members.alive)
-        if self._run_ctx is None or n == self._hosts_from:
+        """Which process hosts which loop, from the tokens seen so far (:meth:`watch`; again
+        when more came: a process's name token may arrive after the tokens of its loops)."""
+        alive = self.members.alive
+        if self.context is None or len(alive) == self._hosts_from:
             return
-        self._hosts_from = n
-        seen = members.joined | members.alive
-        self._hosts = {r: loop_hosts(self._run_ctx, seen, r) for r in set(_BATCH_TO.values())}
+        self._hosts_from = len(alive)
+        self._hosts = {r: loop_hosts(self.context, alive, r) for r in set(_BATCH_TO.values())}
         self._dest.clear()
 
     def status(self, state: NodeState, detail: str = "", *, tick: int = 0) -> None:
@@ -407,7 +404,6 @@ class Node:
         names = names or [self.node]
         if self.node not in names:  # a process hosting several loops: its own name too
             self.members.token(self.node)
-        self._run_ctx = RunContext.of(scenario, run_id=self.run_id)
         self.members.join(scenario, names, timeout_s, self.check_stop, self._take)
 
     def watch(self, needed: Iterable[str] = ()) -> None:

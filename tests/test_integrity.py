@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 import pytest
-from busutil import ROOT, bus_run, export_csv, simulate_csv
+from busutil import ROOT, bus_run_beside, export_csv, simulate_csv
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -119,7 +119,6 @@ def test_stray_messages_on_a_run_are_counted_and_change_nothing(tmp_path) -> Non
     reaches it: what this checks is every node's own strictness (a sealed run does not let
     it in at all: tests/test_sealed.py)."""
     port, run_id = free_port(), keys.new_run_id()
-    done = threading.Event()
     other = m.encode(m.Measurement(loop=1, t=0, stamp_ns=1, x=(0.0, 0.0, 0.0)))
     stray = [
         (keys.measurement(run_id, "loop-a"), b""),
@@ -129,7 +128,7 @@ def test_stray_messages_on_a_run_are_counted_and_change_nothing(tmp_path) -> Non
     ]
     sent = [0]
 
-    def stranger() -> None:
+    def stranger(done: threading.Event) -> None:
         with open_session(NetConfig(connect=(f"tcp/127.0.0.1:{port}",))) as s:
             while not done.is_set():
                 for k, data in stray:
@@ -137,16 +136,10 @@ def test_stray_messages_on_a_run_are_counted_and_change_nothing(tmp_path) -> Non
                     sent[0] += 1
                 time.sleep(0.005)
 
-    th = threading.Thread(target=stranger, daemon=True)
-    th.start()
-    try:
-        rep = bus_run(
-            RR, tmp_path / "s.mcap", settings={"run.ticks": 300}, port=port, run_id=run_id,
-            sealed=False,
-        )  # fmt: skip
-    finally:
-        done.set()
-        th.join(10)
+    rep = bus_run_beside(
+        stranger, RR, tmp_path / "s.mcap", settings={"run.ticks": 300}, port=port,
+        run_id=run_id, sealed=False,
+    )  # fmt: skip
     assert rep.returncode == 0, rep.message
     assert sent[0] > 40
     assert export_csv(rep.out) == simulate_csv(RR, 300)

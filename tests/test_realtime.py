@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from busutil import bus_run, messages
+from busutil import bus_run_beside, messages
 
 from bus.net import NetConfig, free_port, open_session
 from ncs.inprocess import simulate
@@ -112,10 +112,9 @@ def test_a_stalled_controller_does_not_make_misses_cascade(tmp_path: Path) -> No
     scenario = sc.load(path)
     run_id, port = keys.new_run_id(), free_port()
     staller = Staller(run_id)
-    done = threading.Event()
     login: list[str] = []  # the run's credentials: the test watches as one of its own
 
-    def watch() -> None:
+    def watch(done: threading.Event) -> None:
         while not login and not done.is_set():
             done.wait(0.01)
         net = NetConfig(connect=(f"tcp/127.0.0.1:{port}",), credentials=login[0] if login else None)
@@ -136,17 +135,13 @@ def test_a_stalled_controller_does_not_make_misses_cascade(tmp_path: Path) -> No
             for s in subs:
                 s.undeclare()
 
-    watcher = threading.Thread(target=watch, daemon=True)
-    watcher.start()
     try:
-        rep = bus_run(
-            scenario, tmp_path / "stall.mcap", run_id=run_id, port=port, timeout_s=120,
+        rep = bus_run_beside(
+            watch, scenario, tmp_path / "stall.mcap", run_id=run_id, port=port, timeout_s=120,
             on_start=lambda _kids, logdir: login.append(str(logdir / "auth" / "credentials.json")),
         )  # fmt: skip
     finally:
         staller.resume()
-        done.set()
-        watcher.join(10)
     assert rep.returncode == 0, rep.message
     b0, b1 = staller.stopped_at, staller.resumed_at
     assert b0 is not None and b1 is not None, "the controller was never stopped and resumed"
