@@ -74,7 +74,7 @@ def reply_of(loop: LoopSpec, d: Decision, stamp_ns: int) -> ControllerReply:
         t_sent=d.t,
         t0=d.t,
         m=loop.m,
-        u=tuple(float(v) for v in d.u.reshape(-1)),
+        u=tuple(np.asarray(d.u, dtype=float).reshape(-1).tolist()),
         status=d.status,
     )
     return ControllerReply(

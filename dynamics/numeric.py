@@ -73,7 +73,11 @@ class NumericFunction:
 
 
 def _fill(dst: np.ndarray, value: Any) -> None:
-    if np.ndim(value) > 1:
+    kind = type(value)
+    if kind is np.ndarray:  # the common cases first: no np.ndim, which converts the value
+        if value.ndim > 1:
+            value = value.ravel(order="F")
+    elif kind is not float and kind is not int and np.ndim(value) > 1:
         value = np.ravel(value, order="F")
     dst[:] = value
 

@@ -57,7 +57,7 @@ class PlantLoop:
             loop=self.loop.index,
             t=t,
             stamp_ns=stamp_ns,
-            x=tuple(float(v) for v in self.sim.x),
+            x=tuple(self.sim.x.tolist()),
             solve_deadline_ns=deadline_ns,
         )
 
@@ -99,15 +99,15 @@ class PlantLoop:
             loop=self.loop.index,
             t=t,
             stamp_ns=stamp_ns,
-            x=tuple(float(v) for v in x),
-            u=tuple(float(v) for v in u),
+            x=tuple(x.tolist()),
+            u=tuple(np.asarray(u, dtype=float).tolist()),
             v=self.V.scalar(x),
             source=source,
             seq_t0=seq.t0 if from_buffer else -1,
             seq_status=seq.status if from_buffer else SolveStatus.UNSPECIFIED,
         )
         self.sim.step(u, t)
-        if self.diverged_at is None and not np.all(np.isfinite(self.sim.x)):
+        if self.diverged_at is None and not np.isfinite(self.sim.x).all():
             # nothing after this is a trajectory any more: say so once, where it happened
             self.diverged_at = t + 1
             detail = (

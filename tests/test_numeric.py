@@ -50,6 +50,18 @@ def test_matrix_output_is_column_major_and_outputs_are_copies():
     assert nf(x=[1.0, 1.0])["M"].tolist() == [1.0, 10.0, 1.0, 10.0]
 
 
+def test_a_matrix_input_is_taken_column_major_as_an_array_or_nested_lists():
+    a = ca.SX.sym("A", 2, 2)
+    f = ca.Function("f", [a], [ca.vertcat(a[0, 1], a[1, 0], a[0, 0] + 10 * a[1, 1])])
+    nf = NumericFunction(f)
+    m = np.array([[1.0, 2.0], [3.0, 4.0]])
+    want = _plain(f, m)[0]  # CasADi's own call on the same matrix
+    assert want.tolist() == [2.0, 3.0, 41.0]
+    np.testing.assert_array_equal(nf.first(m), want)
+    np.testing.assert_array_equal(nf.first(m.tolist()), want)
+    np.testing.assert_array_equal(nf.first(np.asfortranarray(m)), want)
+
+
 def test_missing_inputs_are_zero_like_casadi():
     a, b = ca.SX.sym("a"), ca.SX.sym("b")
     f = ca.Function("f", [a, b], [a + 10 * b], ["a", "b"], ["y"])
