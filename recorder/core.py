@@ -56,11 +56,13 @@ class Recorder:
         self.stop: RunStop | None = None
         self.taps: list[Tap] = []  # live views fed with every record (recorder.taps)
         self.last_record = time.monotonic()
-        self._schema: dict[str, str] = {}  # key -> schema name ("" = raw)
+        self._schema: dict[str, tuple[str, str]] = {}  # key -> (schema name, "" = raw; topic)
+        self._may: dict[tuple[str, str], str | None] = {}  # (node, key) -> why not, or None
 
-    def _schema_of(self, key: str) -> str:
-        name = self._schema.get(key)
-        if name is None:
+    def _schema_of(self, key: str) -> tuple[str, str]:
+        """The schema of the messages on ``key`` ("": kept raw) and the topic they go on."""
+        got = self._schema.get(key)
+        if got is None:
             name = ""
             if not keys.is_invalid(key):
                 try:
@@ -70,18 +72,27 @@ class Recorder:
                 cls = keys.KIND_SCHEMA.get(kind) if run_id == self.run_id else None
                 if cls is not None and kind not in ("batch", "record", "ack"):
                     name = cls.schema_name
-            if len(self._schema) < 100_000:
-                self._schema[key] = name
-        return name
+            raw = key if name or keys.is_invalid(key) else keys.invalid(key)
+            got = (name, keys.topic(raw))
+            if len(self._schema) < 100_000:  # garbage keys must not grow it without end
+                self._schema[key] = got
+        return got
+
+    def may_record(self, node: str, loops: set[str], key: str) -> str | None:
+        """:func:`schemas.validate.may_record`, once per node and key."""
+        why = self._may.get((node, key), False)
+        if why is False:
+            why = validate.may_record(self.ctx, node, loops, key)
+            if len(self._may) < 100_000:
+                self._may[(node, key)] = why
+        return why
 
     def write(self, key: str, data: bytes, log_ns: int, publish_ns: int, node: str) -> None:
         """One record of ``node``, on its key's topic, at its log time (``log_ns``: when the
         node recorded it; :mod:`recording.simtime` makes it simulated time in lockstep); a
         key that is not one of the run's is kept raw."""
-        schema = self._schema_of(key)
+        schema, topic = self._schema_of(key)
         log_ns = self.clock.of_bytes(node, schema, data, log_ns)
-        raw = key if schema or keys.is_invalid(key) else keys.invalid(key)
-        topic = keys.topic(raw)
         self.writer.write(topic, schema, data, log_time_ns=log_ns, publish_time_ns=publish_ns)
         for tap in self.taps:
             tap.on_record(topic, schema, data, log_ns)
@@ -143,7 +154,7 @@ class Recorder:
         self.next_seq[node] = batch.seq + 1
         had_final = node in self.finals
         for r in batch.records:
-            why = validate.may_record(self.ctx, node, loops, r.key)
+            why = self.may_record(node, loops, r.key)
             if why is not None:
                 self.protocol_error(r.key, f"from {node}: {why}", r.payload)
                 continue
