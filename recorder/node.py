@@ -41,6 +41,7 @@ log = logging.getLogger(__name__)
 
 STALL_S = 10.0  # after the RunStop: give up on nodes once no record has come this long
 LINGER_S = 0.5  # after the last final status: the acks' time to leave before the session ends
+LEAVING_POLL_S = 0.005  # then: how often it looks whether every node has left
 INTERRUPTED_GRACE_S = 1.0  # after SIGINT/SIGTERM: what has arrived, and then the file
 BACKLOG_BUDGET_BYTES = 512 << 20  # record batches received and not yet written
 FLUSH_EVERY_S = 1.0  # a killed recorder loses at most the last second
@@ -81,7 +82,7 @@ class RecorderRun:
     def record(self) -> None:
         """Write what arrives until the run is over (see the module's docstring)."""
         node, rec = self.node, self.rec
-        last_flush = time.monotonic()
+        last_flush = self.last_item = time.monotonic()
         ending_by: float | None = None  # once the run is over: the bound of the wait
         while True:
             if node.inbox.bytes > BACKLOG_BUDGET_BYTES:
@@ -89,13 +90,17 @@ class RecorderRun:
                     f"{node.inbox.bytes >> 20} MiB of records wait to be written (budget "
                     f"{BACKLOG_BUDGET_BYTES >> 20} MiB): the recorder cannot keep up"
                 )
+            answered = ending_by is not None and not self.pending()
             try:
-                item = node.next(POLL_S, interruptible=not self.interrupted)
+                item = node.next(
+                    LEAVING_POLL_S if answered else POLL_S, interruptible=not self.interrupted
+                )
             except Stop:
                 self.interrupted = True
                 ending_by = time.monotonic() + INTERRUPTED_GRACE_S
                 continue
             if item is not None:
+                self.last_item = time.monotonic()
                 who = rec.on_batch(*item)
                 if who is not None:
                     self.ack(who)
@@ -105,17 +110,19 @@ class RecorderRun:
                 last_flush = now
             if ending_by is None and (rec.stop is not None or self.gone("scheduler")):
                 ending_by = now + STALL_S
-            if ending_by is not None and self.over(item is None, now, ending_by):
+            quiet = now - self.last_item >= POLL_S
+            if ending_by is not None and self.over(quiet, now, ending_by):
                 return
 
     def over(self, quiet: bool, now: float, ending_by: float) -> bool:
         """Once the run is over: whether the recording is done. It waits for the final status
-        of every node that took part while records keep coming (STALL_S), then a moment
-        (LINGER_S) for its last acks to leave, and never for a flood of bytes that are no
-        records of the run."""
+        of every node that took part while records keep coming (STALL_S), then until every
+        such node has left (a node leaves once our ack has reached it), or else a moment for
+        the last acks to leave (``quiet``: nothing for POLL_S; LINGER_S at most), and never
+        for a flood of bytes that are no records of the run."""
         since = now - self.rec.last_record
         if not self.pending():
-            return quiet or since > LINGER_S
+            return quiet or since > LINGER_S or all(self.gone(n) for n in self.rec.first)
         if self.interrupted and now > ending_by:
             return True
         return quiet and now > max(ending_by, self.rec.last_record + STALL_S)
