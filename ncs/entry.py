@@ -3,10 +3,17 @@
 ``ncs run`` forks its nodes from a server that imports the node modules
 (:mod:`ncs.launch.forkserver`). Started before this process imports the command line, the
 two imports run at once, on two cores, instead of one after the other.
+
+Once ``ncs run`` has printed its report, the launcher leaves without the interpreter's
+teardown (finalising NumPy, protobuf and Zenoh takes tens of milliseconds): by then the run
+is over, the recorder has closed the MCAP, the launcher's session is closed and its output
+is flushed here. Every other command ends the usual way.
 """
 
 from __future__ import annotations
 
+import logging
+import os
 import sys
 
 
@@ -16,10 +23,20 @@ def subcommand(argv: list[str]) -> str | None:
 
 
 def entry() -> None:
-    if subcommand(sys.argv[1:]) == "run":
+    run = subcommand(sys.argv[1:]) == "run"
+    if run and not {"-h", "--help"} & set(sys.argv[1:]):
         from ncs.launch.forkserver import start_early
 
         start_early()
     from ncs.cli import main
 
-    sys.exit(main())
+    code = main()
+    if run:
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # a closed pipe: nothing more to say to it
+                pass
+        os._exit(code)
+    sys.exit(code)

@@ -111,6 +111,22 @@ def test_ncs_run_from_the_console_script_quietly(tmp_path) -> None:
     assert open_recording(out).metadata()["recorder"]["count_check"] == "ok"
 
 
+def test_ncs_run_from_the_console_script_keeps_its_exit_code_and_message(tmp_path) -> None:
+    """The console script leaves ``ncs run`` without the interpreter's teardown: the exit
+    code and the error still come out, and the output is piped, so it must be flushed."""
+    script = Path(sys.executable).with_name("ncs")
+    r = subprocess.run(
+        [str(script), "run", str(tmp_path / "none.toml"), "--out", str(tmp_path / "x.mcap")],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert r.stderr.startswith("ncs run: ") and "none.toml" in r.stderr, r.stderr
+    assert not (tmp_path / "x.mcap").exists()
+
+
 def test_a_mistyped_name_gets_a_suggestion(tmp_path, capsys) -> None:
     """Scenario keys, models and loops: the closest allowed name, then all of them."""
     text = (ROOT / "scenarios" / "round-robin.toml").read_text(encoding="utf-8")

@@ -1,6 +1,14 @@
-"""Imported by the forkserver only (``forkserver.PRELOAD``): every child it forks holds the
-stop signals (SIGINT, SIGTERM, SIGHUP) from the instant of the fork until the node has
-installed its own handlers (:meth:`bus.lifecycle.Lifecycle.install` unblocks them).
+"""Imported by the forkserver only (``forkserver.PRELOAD``). Two things.
+
+It leaves without the interpreter's teardown (finalising CasADi, NumPy, protobuf and Zenoh
+takes tens of milliseconds), which ``ncs run`` would wait for: it waits for the server to
+end so that the server's CPU time counts among its children. The server writes nothing and
+owns no file, so there is nothing to lose; the nodes it forks leave through ``os._exit``
+anyway (``multiprocessing``).
+
+And every child it forks holds the stop signals (SIGINT, SIGTERM, SIGHUP) from the instant
+of the fork until the node has installed its own handlers
+(:meth:`bus.lifecycle.Lifecycle.install` unblocks them).
 
 Why: the forkserver ignores SIGINT and a child gets its handlers back only a little after the
 fork, so a signal sent right after the launcher learnt the child's pid was lost, and the node
@@ -12,8 +20,10 @@ touches the child's handlers.
 
 from __future__ import annotations
 
+import atexit
 import os
 import signal
+import sys
 
 from bus.lifecycle import STOP_SIGNALS
 
@@ -23,3 +33,13 @@ def _hold_stop_signals() -> None:
 
 
 os.register_at_fork(after_in_child=_hold_stop_signals)
+
+
+def _leave_now() -> None:
+    for stream in (sys.stdout, sys.stderr):
+        if stream is not None:
+            stream.flush()
+    os._exit(0)
+
+
+atexit.register(_leave_now)  # the last registered runs first: the server's teardown skipped
