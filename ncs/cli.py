@@ -7,28 +7,32 @@ files), 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import os
 import sys
 from collections.abc import Sequence
 
-from ncs.commands import (
-    certify,
-    credentials,
-    export,
-    inspect,
-    plot,
-    router,
-    run,
-    simulate,
-    sweep,
-    view,
-)
 from schemas.errors import NcsError, exit_code
 
 log = logging.getLogger("ncs")
 
-COMMANDS = (simulate, certify, run, export, sweep, router, credentials, inspect, view, plot)
+COMMANDS: dict[str, str] = {
+    "simulate": "run a scenario in-process (no bus): the reference",
+    "certify": "smallest M for which each loop's V is an M-step fs-CLF",
+    "run": "run a scenario as separate processes over Zenoh (MCAP)",
+    "export": "export a recorded run (bus or in-process) as CSV",
+    "sweep": "sweep periods, access sequences or any scenario value, from many states and seeds",
+    "router": "run a Zenoh router (client-mode runs, several hosts)",
+    "credentials": "make new logins for a router (runs across hosts)",
+    "inspect": "summarise a recording: its loops first, then channel, file, topics (--json)",
+    "view": "show a recording in the Rerun viewer, save an .rrd, or render its tabs to PNG",
+    "plot": "paper figure of a loop: states, inputs, V and its bound (--compare several)",
+}
+"""The sub-commands, in the order ``ncs --help`` lists them, with the line it shows for each.
+Command ``X`` is the module ``ncs.commands.X`` (its ``register(sub)`` adds its parser), which
+is imported only when ``X`` is the command given: ``ncs --help`` and each command load
+only what they use."""
 
 EXAMPLES = {
     "simulate": """\
@@ -84,7 +88,20 @@ class _Formatter(argparse.HelpFormatter):
         return "\n\n".join(out)
 
 
-def build_parser() -> argparse.ArgumentParser:
+class _Commands:
+    """The sub-parsers action as a command's ``register`` sees it: its one-line help comes
+    from :data:`COMMANDS`."""
+
+    def __init__(self, sub: argparse._SubParsersAction) -> None:
+        self.sub = sub
+
+    def add_parser(self, name: str, **kw) -> argparse.ArgumentParser:
+        return self.sub.add_parser(name, **{"help": COMMANDS[name], **kw})
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The whole command line; with ``command``, only that command's parser in full (its
+    module imported) and every other as its name and help line (enough for the list)."""
     p = argparse.ArgumentParser(
         prog="ncs",
         description="Networked-control co-simulator: fs-CLF MPC loops sharing one scheduled "
@@ -97,8 +114,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action=_Version, nargs=0, help="print the versions and exit")
     _verbosity(p, default=0)
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    for module in COMMANDS:
-        module.register(sub)
+    for name in COMMANDS:
+        if command is None or name == command:
+            importlib.import_module(f"ncs.commands.{name}").register(_Commands(sub))
+        else:
+            _Commands(sub).add_parser(name)
     for name, sp in sub.choices.items():
         _verbosity(sp, default=argparse.SUPPRESS)  # -v / -q after the sub-command as well
         sp.epilog = "examples:\n" + EXAMPLES[name]
@@ -138,8 +158,9 @@ def version_text() -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
+    word = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(word if word in COMMANDS else "")
     if not [a for a in argv if a not in ("-v", "-vv", "-q", "--verbose", "--quiet")]:
         parser.print_help()  # bare `ncs`: what it can do, not an error
         return 0
@@ -165,10 +186,9 @@ def _suggest_command(parser: argparse.ArgumentParser, argv: list[str]) -> None:
     from schemas.names import did_you_mean
 
     word = next((a for a in argv if not a.startswith("-")), None)
-    names = [m.__name__.rsplit(".", 1)[-1] for m in COMMANDS]
-    if word is not None and word not in names:
-        hint = did_you_mean(word, names)
-        parser.error(f"no command {word!r}{hint} (commands: {', '.join(names)})")
+    if word is not None and word not in COMMANDS:
+        hint = did_you_mean(word, list(COMMANDS))
+        parser.error(f"no command {word!r}{hint} (commands: {', '.join(COMMANDS)})")
 
 
 def entry() -> None:

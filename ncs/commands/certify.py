@@ -14,7 +14,6 @@ from schemas.errors import EXIT_OK
 def register(sub) -> None:
     c = sub.add_parser(
         "certify",
-        help="smallest M for which each loop's V is an M-step fs-CLF",
         description="For each loop, the smallest block length M for which its V is an "
         "M-step finite-step control Lyapunov function with rate c (spec section 2): exactly "
         "for a linear model with quadratic V, else by sampled states. Also the horizon "

@@ -14,7 +14,6 @@ DEFAULT_DIR = Path("config/zenoh/secrets")
 def register(sub) -> None:
     p = sub.add_parser(
         "credentials",
-        help="make new logins for a router (runs across hosts)",
         description="Make new user/password logins for a router started with "
         "config/zenoh/router-auth.json5: the router's dictionary and each client's Zenoh "
         "configuration, 0600 in a 0700 directory (git-ignored by default). Nothing is shipped "

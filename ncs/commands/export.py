@@ -15,7 +15,6 @@ from schemas.errors import EXIT_OK
 def register(sub) -> None:
     p = sub.add_parser(
         "export",
-        help="export a recorded run (bus or in-process) as CSV",
         description="Write a recording's plant states as CSV, with exactly the columns of "
         "ncs simulate --csv (loop, t, x0.., u0.., V, status), so that a lockstep bus run "
         "and its in-process reference compare byte for byte.",

@@ -21,7 +21,6 @@ from schemas.names import did_you_mean
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "inspect",
-        help="summarise a recording: its loops first, then channel, file, topics (--json)",
         description="Summarise a recording. Exit 1 if its recorder found it incomplete "
         "(a node's messages or final status missing: the report says which).",
     )

@@ -36,7 +36,6 @@ def register(sub: Any) -> None:
     sizes = ", ".join(f"{k} {v:g} in" for k, v in WIDTH_IN.items())
     p = sub.add_parser(
         "plot",
-        help="paper figure of a loop: states, inputs, V and its bound (--compare several)",
         description="A figure of states x_i(t), inputs u_j(t) and V(x(t)) with the "
         "contraction bound c V(x(t_b)) at each block end t_b + M (met, or violated: a "
         "cross), block starts as dashed lines. Components are numbered from 0, as in the "

@@ -10,7 +10,6 @@ from bus.routerd import add_router_flags, run
 def register(sub) -> None:
     p = sub.add_parser(
         "router",
-        help="run a Zenoh router (client-mode runs, several hosts)",
         description="Run a Zenoh router (client-mode runs, several hosts).",
     )
     add_router_flags(p)

@@ -28,7 +28,6 @@ JOIN_S = 60.0  # how long nodes wait for each other to join (bus.node's default)
 def register(sub) -> None:
     p = sub.add_parser(
         "run",
-        help="run a scenario as separate processes over Zenoh (MCAP)",
         description="Run a scenario as processes talking over Zenoh on loopback: a plant "
         "and a controller per loop (or one of each with --group), the channel scheduler and "
         "the recorder, which writes every message to MCAP and fails the run if one is "

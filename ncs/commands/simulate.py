@@ -18,7 +18,6 @@ if TYPE_CHECKING:  # CasADi and numpy load when the command runs: `ncs --help` s
 def register(sub) -> None:
     s = sub.add_parser(
         "simulate",
-        help="run a scenario in-process (no bus): the reference",
         description="Run a scenario in one process, without the bus: the reference every bus "
         "run in lockstep equals message for message. Prints a table per loop (solves, "
         "infeasible solves, underruns, max |x| after the first block, final V); --csv writes "

@@ -93,7 +93,6 @@ Ctrl-C keeps the finished runs, prints their table and exits 130."""
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "sweep",
-        help="sweep periods, access sequences or any scenario value, from many states and seeds",
         description=HELP,
         formatter_class=argparse.RawDescriptionHelpFormatter,
         allow_abbrev=False,  # --set is not --settle

@@ -38,7 +38,6 @@ def _size(text: str) -> tuple[int, int]:
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "view",
-        help="show a recording in the Rerun viewer, save an .rrd, or render its tabs to PNG",
         description="Show a recording in the Rerun viewer (overview tab: log10 V of every "
         "loop, channel lanes, the run in a table; one tab per loop: states, input, the fs-CLF "
         "checks, the loop's channel lanes, solver time). --save writes an .rrd without a "
