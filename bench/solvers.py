@@ -519,14 +519,14 @@ def oracle_solves() -> Iterator[None]:
         lq = linear_quadratic(kw["g"], kw["V"], kw["n"], kw["m"])
         self._oracle_P = lq[2] if lq is not None and free and not self.state_bounds else None
 
-    def scaled(self, xi, *, bound=math.inf, t=0, warm=None):
+    def scaled(self, xi, *, bound=math.inf, t=0, warm=None, deadline_ns=None):
         xi = np.asarray(xi, float)
         P = self._oracle_P
         r = math.sqrt(float(xi @ P @ xi)) if P is not None and np.isfinite(xi).all() else 0.0
         if r == 0.0:
-            return solve(self, xi, bound=bound, t=t, warm=warm)
+            return solve(self, xi, bound=bound, t=t, warm=warm, deadline_ns=deadline_ns)
         w = None if warm is None else np.asarray(warm, float) / r
-        sol = solve(self, xi / r, bound=bound / r**2, t=t, warm=w)
+        sol = solve(self, xi / r, bound=bound / r**2, t=t, warm=w, deadline_ns=deadline_ns)
         object.__setattr__(sol, "u", sol.u * r)
         return sol
 
@@ -541,7 +541,7 @@ def oracle_solves() -> Iterator[None]:
 
 
 def oracle_csv(path: Path, ticks: int) -> str:
-    from ncs.cli import write_csv
+    from ncs.analysis.table import write_csv
 
     scenario = sc.load(path)
     with oracle_solves():
@@ -549,11 +549,7 @@ def oracle_csv(path: Path, ticks: int) -> str:
     buf = tempfile.NamedTemporaryFile("w+", suffix=".csv", delete=False)
     buf.close()
     try:
-        write_csv(
-            buf.name,
-            {lp.index: lp.name for lp in scenario.loops},
-            [s for r in res.loops.values() for s in r.states],
-        )
+        write_csv(buf.name, [(r.index, name, r.state_columns()) for name, r in res.loops.items()])
         return Path(buf.name).read_text(encoding="utf-8")
     finally:
         os.unlink(buf.name)
