@@ -291,13 +291,13 @@ class _Gen:
             if kind == "message":
                 v = f'_from_{extra}(p.{name}) if p.HasField("{name}") else None'
             elif kind == "messages":
-                v = f"tuple(_from_{extra}(e) for e in p.{name})"
+                v = f"tuple(map(_from_{extra}, p.{name}))"
             elif kind == "enum":  # an unknown number is a ValueError, as in __post_init__
                 v = f"_{extra}_BY_NUMBER.get(p.{name}) or {extra}(p.{name})"
             elif kind == "enums":
                 v = f"tuple({extra}(e) for e in p.{name})"
-            elif kind == "scalars":
-                v = f"tuple(p.{name})"
+            elif kind == "scalars":  # a slice is a list at once: faster than iterating
+                v = f"tuple(p.{name}[:])"
             elif kind == "map":
                 v = f"dict(p.{name})"
             else:
@@ -318,19 +318,28 @@ class _Gen:
             fields = self._fields(msg)
             w("")
             w("")
-            w(f"def _to_{msg.name}(m: {msg.name}) -> Any:")
-            args = []
+            # a message inside a message goes in as a dict of its fields: protobuf builds it
+            # in place, where an object built first would be built and then copied
+            values = []
             for name, _ann, _d, kind, extra in fields:
                 if kind == "message":
-                    args.append(f"{name}=None if m.{name} is None else _to_{extra}(m.{name})")
+                    values.append((name, f"None if m.{name} is None else _dict_{extra}(m.{name})"))
                 elif kind == "messages":
-                    args.append(f"{name}=[_to_{extra}(e) for e in m.{name}]")
+                    values.append((name, f"[_dict_{extra}(e) for e in m.{name}]"))
                 else:
-                    args.append(f"{name}=m.{name}")
+                    values.append((name, f"m.{name}"))
+            w(f"def _to_{msg.name}(m: {msg.name}) -> Any:")
             w(f"    return _pb.{msg.name}(")
-            for a in args:
-                w(f"        {a},")
+            for name, v in values:
+                w(f"        {name}={v},")
             w("    )")
+            w("")
+            w("")
+            w(f"def _dict_{msg.name}(m: {msg.name}) -> dict[str, Any]:")
+            w("    return {")
+            for name, v in values:
+                w(f'        "{name}": {v},')
+            w("    }")
             w("")
             w("")
             self._from(msg, fields)
@@ -341,7 +350,7 @@ class _Gen:
                 if kind == "message":
                     checks.append(f'(p.HasField("{name}") and _unknown_{extra}(p.{name}))')
                 elif kind == "messages":
-                    checks.append(f"any(_unknown_{extra}(e) for e in p.{name})")
+                    checks.append(f"any(map(_unknown_{extra}, p.{name}))")
             w("    return " + " or ".join(checks))
         self.lines.insert(
             self.lines.index("from schemas import messages_pb2 as _pb"),

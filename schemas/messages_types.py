@@ -466,6 +466,21 @@ def _to_RunStart(m: RunStart) -> Any:
     )
 
 
+def _dict_RunStart(m: RunStart) -> dict[str, Any]:
+    return {
+        "run_id": m.run_id,
+        "scenario_path": m.scenario_path,
+        "scenario_toml": m.scenario_toml,
+        "seed": m.seed,
+        "mode": m.mode,
+        "ticks": m.ticks,
+        "tick_period_ns": m.tick_period_ns,
+        "loops": m.loops,
+        "versions": m.versions,
+        "stamp_ns": m.stamp_ns,
+    }
+
+
 _RunStart__run_id = RunStart.__dict__["run_id"].__set__
 _RunStart__scenario_path = RunStart.__dict__["scenario_path"].__set__
 _RunStart__scenario_toml = RunStart.__dict__["scenario_toml"].__set__
@@ -487,7 +502,7 @@ def _from_RunStart(p: Any) -> RunStart:
     _RunStart__mode(o, p.mode)
     _RunStart__ticks(o, p.ticks)
     _RunStart__tick_period_ns(o, p.tick_period_ns)
-    _RunStart__loops(o, tuple(p.loops))
+    _RunStart__loops(o, tuple(p.loops[:]))
     _RunStart__versions(o, dict(p.versions))
     _RunStart__stamp_ns(o, p.stamp_ns)
     o._check()
@@ -508,6 +523,15 @@ def _to_Tick(m: Tick) -> Any:
     )
 
 
+def _dict_Tick(m: Tick) -> dict[str, Any]:
+    return {
+        "t": m.t,
+        "stamp_ns": m.stamp_ns,
+        "granted": m.granted,
+        "slot": m.slot,
+    }
+
+
 _Tick__t = Tick.__dict__["t"].__set__
 _Tick__stamp_ns = Tick.__dict__["stamp_ns"].__set__
 _Tick__granted = Tick.__dict__["granted"].__set__
@@ -518,7 +542,7 @@ def _from_Tick(p: Any) -> Tick:
     o = _new(Tick)
     _Tick__t(o, p.t)
     _Tick__stamp_ns(o, p.stamp_ns)
-    _Tick__granted(o, tuple(p.granted))
+    _Tick__granted(o, tuple(p.granted[:]))
     _Tick__slot(o, p.slot)
     return o
 
@@ -538,6 +562,16 @@ def _to_Measurement(m: Measurement) -> Any:
     )
 
 
+def _dict_Measurement(m: Measurement) -> dict[str, Any]:
+    return {
+        "loop": m.loop,
+        "t": m.t,
+        "stamp_ns": m.stamp_ns,
+        "x": m.x,
+        "solve_deadline_ns": m.solve_deadline_ns,
+    }
+
+
 _Measurement__loop = Measurement.__dict__["loop"].__set__
 _Measurement__t = Measurement.__dict__["t"].__set__
 _Measurement__stamp_ns = Measurement.__dict__["stamp_ns"].__set__
@@ -550,7 +584,7 @@ def _from_Measurement(p: Any) -> Measurement:
     _Measurement__loop(o, p.loop)
     _Measurement__t(o, p.t)
     _Measurement__stamp_ns(o, p.stamp_ns)
-    _Measurement__x(o, tuple(p.x))
+    _Measurement__x(o, tuple(p.x[:]))
     _Measurement__solve_deadline_ns(o, p.solve_deadline_ns)
     o._check()
     return o
@@ -572,6 +606,17 @@ def _to_ControlSequence(m: ControlSequence) -> Any:
     )
 
 
+def _dict_ControlSequence(m: ControlSequence) -> dict[str, Any]:
+    return {
+        "loop": m.loop,
+        "t_sent": m.t_sent,
+        "t0": m.t0,
+        "m": m.m,
+        "u": m.u,
+        "status": m.status,
+    }
+
+
 _ControlSequence__loop = ControlSequence.__dict__["loop"].__set__
 _ControlSequence__t_sent = ControlSequence.__dict__["t_sent"].__set__
 _ControlSequence__t0 = ControlSequence.__dict__["t0"].__set__
@@ -586,7 +631,7 @@ def _from_ControlSequence(p: Any) -> ControlSequence:
     _ControlSequence__t_sent(o, p.t_sent)
     _ControlSequence__t0(o, p.t0)
     _ControlSequence__m(o, p.m)
-    _ControlSequence__u(o, tuple(p.u))
+    _ControlSequence__u(o, tuple(p.u[:]))
     _ControlSequence__status(o, _SolveStatus_BY_NUMBER.get(p.status) or SolveStatus(p.status))
     o._check()
     return o
@@ -610,6 +655,21 @@ def _to_SolverStats(m: SolverStats) -> Any:
         starts_time_ns=m.starts_time_ns,
         guard=m.guard,
     )
+
+
+def _dict_SolverStats(m: SolverStats) -> dict[str, Any]:
+    return {
+        "status": m.status,
+        "iterations": m.iterations,
+        "solve_time_ns": m.solve_time_ns,
+        "objective": m.objective,
+        "slack": m.slack,
+        "problem": m.problem,
+        "horizon": m.horizon,
+        "starts": m.starts,
+        "starts_time_ns": m.starts_time_ns,
+        "guard": m.guard,
+    }
 
 
 _SolverStats__status = SolverStats.__dict__["status"].__set__
@@ -651,9 +711,20 @@ def _to_ControllerReply(m: ControllerReply) -> Any:
         t=m.t,
         stamp_ns=m.stamp_ns,
         kind=m.kind,
-        sequence=None if m.sequence is None else _to_ControlSequence(m.sequence),
-        stats=None if m.stats is None else _to_SolverStats(m.stats),
+        sequence=None if m.sequence is None else _dict_ControlSequence(m.sequence),
+        stats=None if m.stats is None else _dict_SolverStats(m.stats),
     )
+
+
+def _dict_ControllerReply(m: ControllerReply) -> dict[str, Any]:
+    return {
+        "loop": m.loop,
+        "t": m.t,
+        "stamp_ns": m.stamp_ns,
+        "kind": m.kind,
+        "sequence": None if m.sequence is None else _dict_ControlSequence(m.sequence),
+        "stats": None if m.stats is None else _dict_SolverStats(m.stats),
+    }
 
 
 _ControllerReply__loop = ControllerReply.__dict__["loop"].__set__
@@ -701,6 +772,20 @@ def _to_PlantState(m: PlantState) -> Any:
     )
 
 
+def _dict_PlantState(m: PlantState) -> dict[str, Any]:
+    return {
+        "loop": m.loop,
+        "t": m.t,
+        "stamp_ns": m.stamp_ns,
+        "x": m.x,
+        "u": m.u,
+        "v": m.v,
+        "source": m.source,
+        "seq_t0": m.seq_t0,
+        "seq_status": m.seq_status,
+    }
+
+
 _PlantState__loop = PlantState.__dict__["loop"].__set__
 _PlantState__t = PlantState.__dict__["t"].__set__
 _PlantState__stamp_ns = PlantState.__dict__["stamp_ns"].__set__
@@ -717,8 +802,8 @@ def _from_PlantState(p: Any) -> PlantState:
     _PlantState__loop(o, p.loop)
     _PlantState__t(o, p.t)
     _PlantState__stamp_ns(o, p.stamp_ns)
-    _PlantState__x(o, tuple(p.x))
-    _PlantState__u(o, tuple(p.u))
+    _PlantState__x(o, tuple(p.x[:]))
+    _PlantState__u(o, tuple(p.u[:]))
     _PlantState__v(o, p.v)
     _PlantState__source(o, _InputSource_BY_NUMBER.get(p.source) or InputSource(p.source))
     _PlantState__seq_t0(o, p.seq_t0)
@@ -747,6 +832,19 @@ def _to_ChannelEvent(m: ChannelEvent) -> Any:
     )
 
 
+def _dict_ChannelEvent(m: ChannelEvent) -> dict[str, Any]:
+    return {
+        "t": m.t,
+        "stamp_ns": m.stamp_ns,
+        "loop": m.loop,
+        "kind": m.kind,
+        "delay_ticks": m.delay_ticks,
+        "lateness_ns": m.lateness_ns,
+        "detail": m.detail,
+        "ticks": m.ticks,
+    }
+
+
 _ChannelEvent__t = ChannelEvent.__dict__["t"].__set__
 _ChannelEvent__stamp_ns = ChannelEvent.__dict__["stamp_ns"].__set__
 _ChannelEvent__loop = ChannelEvent.__dict__["loop"].__set__
@@ -766,7 +864,7 @@ def _from_ChannelEvent(p: Any) -> ChannelEvent:
     _ChannelEvent__delay_ticks(o, p.delay_ticks)
     _ChannelEvent__lateness_ns(o, p.lateness_ns)
     _ChannelEvent__detail(o, p.detail)
-    _ChannelEvent__ticks(o, tuple(p.ticks))
+    _ChannelEvent__ticks(o, tuple(p.ticks[:]))
     o._check()
     return o
 
@@ -789,6 +887,21 @@ def _to_NodeStatus(m: NodeStatus) -> Any:
         tick=m.tick,
         cpu_ns=m.cpu_ns,
     )
+
+
+def _dict_NodeStatus(m: NodeStatus) -> dict[str, Any]:
+    return {
+        "node": m.node,
+        "role": m.role,
+        "state": m.state,
+        "stamp_ns": m.stamp_ns,
+        "published": m.published,
+        "protocol_errors": m.protocol_errors,
+        "detail": m.detail,
+        "pid": m.pid,
+        "tick": m.tick,
+        "cpu_ns": m.cpu_ns,
+    }
 
 
 _NodeStatus__node = NodeStatus.__dict__["node"].__set__
@@ -833,6 +946,15 @@ def _to_RunStop(m: RunStop) -> Any:
     )
 
 
+def _dict_RunStop(m: RunStop) -> dict[str, Any]:
+    return {
+        "stamp_ns": m.stamp_ns,
+        "ticks_done": m.ticks_done,
+        "reason": m.reason,
+        "detail": m.detail,
+    }
+
+
 _RunStop__stamp_ns = RunStop.__dict__["stamp_ns"].__set__
 _RunStop__ticks_done = RunStop.__dict__["ticks_done"].__set__
 _RunStop__reason = RunStop.__dict__["reason"].__set__
@@ -861,6 +983,13 @@ def _to_BatchEntry(m: BatchEntry) -> Any:
     )
 
 
+def _dict_BatchEntry(m: BatchEntry) -> dict[str, Any]:
+    return {
+        "key": m.key,
+        "payload": m.payload,
+    }
+
+
 _BatchEntry__key = BatchEntry.__dict__["key"].__set__
 _BatchEntry__payload = BatchEntry.__dict__["payload"].__set__
 
@@ -879,8 +1008,14 @@ def _unknown_BatchEntry(p: Any) -> bool:
 
 def _to_Batch(m: Batch) -> Any:
     return _pb.Batch(
-        entries=[_to_BatchEntry(e) for e in m.entries],
+        entries=[_dict_BatchEntry(e) for e in m.entries],
     )
+
+
+def _dict_Batch(m: Batch) -> dict[str, Any]:
+    return {
+        "entries": [_dict_BatchEntry(e) for e in m.entries],
+    }
 
 
 _Batch__entries = Batch.__dict__["entries"].__set__
@@ -888,20 +1023,27 @@ _Batch__entries = Batch.__dict__["entries"].__set__
 
 def _from_Batch(p: Any) -> Batch:
     o = _new(Batch)
-    _Batch__entries(o, tuple(_from_BatchEntry(e) for e in p.entries))
+    _Batch__entries(o, tuple(map(_from_BatchEntry, p.entries)))
     return o
 
 
 def _unknown_Batch(p: Any) -> bool:
     """Whether ``p`` or a message inside it holds fields unknown to the schema."""
-    return bool(len(_UnknownFieldSet(p))) or any(_unknown_BatchEntry(e) for e in p.entries)
+    return bool(len(_UnknownFieldSet(p))) or any(map(_unknown_BatchEntry, p.entries))
 
 
 def _to_Delivery(m: Delivery) -> Any:
     return _pb.Delivery(
         t=m.t,
-        sequence=None if m.sequence is None else _to_ControlSequence(m.sequence),
+        sequence=None if m.sequence is None else _dict_ControlSequence(m.sequence),
     )
+
+
+def _dict_Delivery(m: Delivery) -> dict[str, Any]:
+    return {
+        "t": m.t,
+        "sequence": None if m.sequence is None else _dict_ControlSequence(m.sequence),
+    }
 
 
 _Delivery__t = Delivery.__dict__["t"].__set__
@@ -929,10 +1071,22 @@ def _to_Advance(m: Advance) -> Any:
         t_apply=m.t_apply,
         t=m.t,
         granted=m.granted,
-        deliveries=[_to_Delivery(e) for e in m.deliveries],
+        deliveries=[_dict_Delivery(e) for e in m.deliveries],
         stamp_ns=m.stamp_ns,
         solve_deadline_ns=m.solve_deadline_ns,
     )
+
+
+def _dict_Advance(m: Advance) -> dict[str, Any]:
+    return {
+        "loop": m.loop,
+        "t_apply": m.t_apply,
+        "t": m.t,
+        "granted": m.granted,
+        "deliveries": [_dict_Delivery(e) for e in m.deliveries],
+        "stamp_ns": m.stamp_ns,
+        "solve_deadline_ns": m.solve_deadline_ns,
+    }
 
 
 _Advance__loop = Advance.__dict__["loop"].__set__
@@ -950,7 +1104,7 @@ def _from_Advance(p: Any) -> Advance:
     _Advance__t_apply(o, p.t_apply)
     _Advance__t(o, p.t)
     _Advance__granted(o, p.granted)
-    _Advance__deliveries(o, tuple(_from_Delivery(e) for e in p.deliveries))
+    _Advance__deliveries(o, tuple(map(_from_Delivery, p.deliveries)))
     _Advance__stamp_ns(o, p.stamp_ns)
     _Advance__solve_deadline_ns(o, p.solve_deadline_ns)
     o._check()
@@ -959,7 +1113,7 @@ def _from_Advance(p: Any) -> Advance:
 
 def _unknown_Advance(p: Any) -> bool:
     """Whether ``p`` or a message inside it holds fields unknown to the schema."""
-    return bool(len(_UnknownFieldSet(p))) or any(_unknown_Delivery(e) for e in p.deliveries)
+    return bool(len(_UnknownFieldSet(p))) or any(map(_unknown_Delivery, p.deliveries))
 
 
 def _to_Record(m: Record) -> Any:
@@ -969,6 +1123,15 @@ def _to_Record(m: Record) -> Any:
         log_time_ns=m.log_time_ns,
         publish_time_ns=m.publish_time_ns,
     )
+
+
+def _dict_Record(m: Record) -> dict[str, Any]:
+    return {
+        "key": m.key,
+        "payload": m.payload,
+        "log_time_ns": m.log_time_ns,
+        "publish_time_ns": m.publish_time_ns,
+    }
 
 
 _Record__key = Record.__dict__["key"].__set__
@@ -995,8 +1158,16 @@ def _to_RecordBatch(m: RecordBatch) -> Any:
     return _pb.RecordBatch(
         node=m.node,
         seq=m.seq,
-        records=[_to_Record(e) for e in m.records],
+        records=[_dict_Record(e) for e in m.records],
     )
+
+
+def _dict_RecordBatch(m: RecordBatch) -> dict[str, Any]:
+    return {
+        "node": m.node,
+        "seq": m.seq,
+        "records": [_dict_Record(e) for e in m.records],
+    }
 
 
 _RecordBatch__node = RecordBatch.__dict__["node"].__set__
@@ -1008,13 +1179,13 @@ def _from_RecordBatch(p: Any) -> RecordBatch:
     o = _new(RecordBatch)
     _RecordBatch__node(o, p.node)
     _RecordBatch__seq(o, p.seq)
-    _RecordBatch__records(o, tuple(_from_Record(e) for e in p.records))
+    _RecordBatch__records(o, tuple(map(_from_Record, p.records)))
     return o
 
 
 def _unknown_RecordBatch(p: Any) -> bool:
     """Whether ``p`` or a message inside it holds fields unknown to the schema."""
-    return bool(len(_UnknownFieldSet(p))) or any(_unknown_Record(e) for e in p.records)
+    return bool(len(_UnknownFieldSet(p))) or any(map(_unknown_Record, p.records))
 
 
 def _to_RecordAck(m: RecordAck) -> Any:
@@ -1023,6 +1194,14 @@ def _to_RecordAck(m: RecordAck) -> Any:
         complete=m.complete,
         detail=m.detail,
     )
+
+
+def _dict_RecordAck(m: RecordAck) -> dict[str, Any]:
+    return {
+        "node": m.node,
+        "complete": m.complete,
+        "detail": m.detail,
+    }
 
 
 _RecordAck__node = RecordAck.__dict__["node"].__set__
