@@ -54,14 +54,15 @@ from schemas.foxglove import Log as FoxgloveLog
 from schemas.foxglove import LogLevel
 from schemas.messages import (
     Batch,
-    BatchEntry,
     ChannelEvent,
     ChannelEventKind,
     NodeState,
     NodeStatus,
     RecordAck,
     decode,
+    decode_container,
     encode,
+    proto_class,
 )
 from schemas.validate import RunContext, decode_for, loop_hosts
 
@@ -72,6 +73,7 @@ POLL_S = 0.05  # waits that are not next() look at the stop flag at least this o
 ACK_TIMEOUT_S = 10.0  # at the end: wait this long at most for the recorder's RecordAck
 INVALID_KEEP_BYTES = 4096  # of a rejected message, the bytes kept for the recording
 READY_PREFIX = keys.READY_PREFIX
+_BatchPb = proto_class(Batch)  # built as protobuf at once: no dataclass per entry
 
 __all__ = [
     "ACK_TIMEOUT_S",
@@ -303,8 +305,8 @@ class Node:
             if len(items) == 1:
                 self.put(*items[0])
             else:
-                batch = Batch(entries=tuple(BatchEntry(key=k, payload=d) for k, d in items))
-                self.put(keys.batch(self.run_id, kind, self.node), encode(batch))
+                batch = _BatchPb(entries=[{"key": k, "payload": d} for k, d in items])
+                self.put(keys.batch(self.run_id, kind, self.node), batch.SerializeToString())
 
     def _destination(self, kind: str, key: str) -> str:
         """The node a message of batch ``kind`` on ``key`` goes to: a Batch holds the entries
@@ -509,7 +511,7 @@ class Node:
         self._ready.append((item.key, msg, item.arrived_ns))
 
     def _unbatch(self, item: Sample, entries: EntryFilter) -> None:
-        for e in decode(Batch, item.data).entries:
+        for e in decode_container(Batch, item.data).entries:
             cls = entries.schema_of(e.key)
             if cls is None:  # an entry for another subscriber
                 continue

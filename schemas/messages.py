@@ -157,16 +157,28 @@ def decode(schema: str | type, data: bytes) -> Any:
     schema does not know (typically another message type's bytes) and invalid content.
     """
     cls = _type(schema)
+    pb = _checked(cls, data)
+    try:
+        return _FROM_PB[cls](pb)
+    except (ValueError, TypeError) as e:
+        raise ProtocolError(f"{cls.schema_name}: invalid message: {e}") from None
+
+
+def _checked(cls: type, data: bytes) -> Any:
     pb = _parse(cls, data)
     if _UNKNOWN[cls](pb):
         raise ProtocolError(
             f"{cls.schema_name}: {len(data)} bytes hold fields unknown to the schema "
             "(another message type?)"
         )
-    try:
-        return _FROM_PB[cls](pb)
-    except (ValueError, TypeError) as e:
-        raise ProtocolError(f"{cls.schema_name}: invalid message: {e}") from None
+    return pb
+
+
+def decode_container(schema: str | type, data: bytes) -> Any:
+    """:func:`decode`'s checks of the bytes (wire format, unknown fields) without the
+    dataclass: the protobuf object, for a message without rules whose parts are decoded
+    one by one (a ``Batch``'s entries, a ``RecordBatch``'s records)."""
+    return _checked(_type(schema), data)
 
 
 def has_unknown_fields(pb: Any) -> bool:
@@ -216,6 +228,7 @@ __all__ = [
     "SolverStats",
     "Tick",
     "decode",
+    "decode_container",
     "decode_proto",
     "encode",
     "file_descriptor_proto",
