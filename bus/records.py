@@ -27,7 +27,6 @@ from schemas import messages as m
 FLUSH_PERIOD_S = 0.02  # records wait at most about this long for the recorder
 FLUSH_RECORDS = 512  # ... or until this many are waiting
 RECORD_BUDGET_BYTES = 256 << 20  # unflushed records a node may hold before it fails the run
-_RecordPb = m.proto_class(m.Record)
 _RecordBatchPb = m.proto_class(m.RecordBatch)
 
 
@@ -64,7 +63,14 @@ class RecordLog:
 
     def add(self, key: str, data: bytes, publish_ns: int) -> None:
         now = time.time_ns()
-        rec = _RecordPb(key=key, payload=data, log_time_ns=now, publish_time_ns=publish_ns or now)
+        # the fields of a Record, made one at flush time: protobuf builds a batch's records
+        # from dicts in place, where Record objects made here would be copied into it
+        rec = {
+            "key": key,
+            "payload": data,
+            "log_time_ns": now,
+            "publish_time_ns": publish_ns or now,
+        }
         with self.lock:
             if not self.records:
                 self.oldest = time.monotonic()

@@ -280,7 +280,7 @@ with Node(role="plant", name="x", run_id="sigtest", net=NetConfig()) as node:
         node.next(5.0)
     except Stop:
         print("stopped", flush=True)
-    logged = [r.payload for r in node.records.take()]
+    logged = [r["payload"] for r in node.records.take()]
     print("signal line recorded:", any(b"signal 2, stopping" in p for p in logged), flush=True)
 """
 
