@@ -9,6 +9,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
+from bus.inbox import precise_timeouts
 from bus.net import net_config
 from bus.node import Node, Stop
 from schemas import keys
@@ -63,6 +64,8 @@ def node_main(
     logging.basicConfig(level=logging.INFO, format=f"%(levelname)s {role}: %(message)s")
     try:
         scenario = sc.load(args.scenario)
+        if scenario.run.realtime:  # it measures and sends at the end of timed waits
+            precise_timeouts()
         names = sc.parse_loop_list(getattr(args, "loops", None))
         loops = [lp.name for lp in scenario.select(names)]
         name = host_name([scenario.loop(n) for n in loops]) if hosts_loops else ""

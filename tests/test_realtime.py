@@ -173,3 +173,43 @@ def test_a_stalled_controller_does_not_make_misses_cascade(tmp_path: Path) -> No
         f"back under V_pre at t={back} ({back - b1} ticks after); "
         f"{len(misses)} misses, {len(skipped)} measurements skipped"
     )
+
+
+def _slack_seen(kids: list, seen: dict[str, set[int]], done: threading.Event) -> None:
+    """Read each node process's timer slack (/proc/PID/timerslack_ns, its main thread's)
+    until the run has ended."""
+    while not done.is_set():
+        for k in kids:
+            if k.proc is not None and k.proc.poll() is None:
+                try:
+                    text = Path(f"/proc/{k.proc.pid}/timerslack_ns").read_text()
+                except OSError:  # it has just ended
+                    continue
+                seen.setdefault(k.name, set()).add(int(text))
+        done.wait(0.005)
+
+
+@pytest.mark.skipif(not Path("/proc/self/timerslack_ns").exists(), reason="Linux only")
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_a_real_time_node_waits_with_a_timer_slack_of_a_microsecond(tmp_path: Path, mode) -> None:
+    """The kernel lets a timed wait end up to 50 us late (its default timer slack); a
+    real-time node's waits end on the tick (bus.inbox.precise_timeouts). Lockstep keeps the
+    default. Each node's slack is read while the run goes on, from its start to its end."""
+    from bus.inbox import TIMER_SLACK_NS
+
+    default = int(Path("/proc/self/timerslack_ns").read_text())
+    text = SCENARIO.format(ticks=100, period=PERIOD_S)
+    scenario = sc.with_settings(sc.loads(text), {"run.mode": mode})
+    kids: list = []
+    seen: dict[str, set[int]] = {}
+    rep = bus_run_beside(
+        lambda done: _slack_seen(kids, seen, done), scenario, tmp_path / "slack.mcap",
+        on_start=lambda ks, _logdir: kids.extend(ks),
+    )  # fmt: skip
+    assert rep.returncode == 0, rep.message
+    assert set(seen) == {"scheduler", "plant/a", "controller/a", "recorder"}, seen
+    for name, values in seen.items():
+        if mode == "realtime":  # the forkserver's slack until it is set, then ours
+            assert TIMER_SLACK_NS in values and values <= {default, TIMER_SLACK_NS}, (name, seen)
+        else:
+            assert values == {default}, (name, seen)
