@@ -63,8 +63,8 @@ class RecordLog:
 
     def add(self, key: str, data: bytes, publish_ns: int) -> None:
         now = time.time_ns()
-        # the fields of a Record, made one at flush time: protobuf builds a batch's records
-        # from dicts in place, where Record objects made here would be copied into it
+        # a Record's fields, made into one when the batch is: protobuf builds a batch's
+        # records from dicts in place, where Record objects made here would be copied
         rec = {
             "key": key,
             "payload": data,
