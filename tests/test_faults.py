@@ -191,14 +191,22 @@ def a_run(router: RouterProcess, tmp_path: Path, *, run_id: str, mode: str):
 
 
 def wait_for_fault_point(run: Run, mode: str, need: str | None = None) -> int:
-    run.obs.wait(
-        lambda: (
-            max(run.obs.ticks, default=-1) >= FAULT_AT_TICK[mode]
-            and (need is None or need in run.obs.pids)
-        ),
-        START_TIMEOUT_S,
-        f"tick {FAULT_AT_TICK[mode]}" + (f" and {need}'s pid" if need else ""),
-    )
+    try:
+        run.obs.wait(
+            lambda: (
+                max(run.obs.ticks, default=-1) >= FAULT_AT_TICK[mode]
+                and (need is None or need in run.obs.pids)
+            ),
+            START_TIMEOUT_S,
+            f"tick {FAULT_AT_TICK[mode]}" + (f" and {need}'s pid" if need else ""),
+        )
+    except AssertionError as exc:  # what the launcher said, to tell its failure from ours
+        running = run.proc.poll() is None
+        if running:
+            run.proc.kill()
+        _, err = run.proc.communicate(timeout=10)
+        state = "was still running (killed now)" if running else f"exited {run.proc.returncode}"
+        raise AssertionError(f"{exc}; ncs run {state}, its stderr:\n{err[-3000:]}") from None
     return run.obs.last_tick()
 
 
