@@ -10,40 +10,18 @@ node watches (the launcher's pidfd): nothing else of a node needs a thread of it
 Items are typed: :class:`Sample` (a message to decode), :class:`Alive` (a liveliness token
 appeared or vanished). A stop request is no item: it is the node's flag, and
 :meth:`Inbox.wake` makes a sleeping :meth:`Inbox.get` return so the flag is seen at once.
-
-A timed wait ends when its time is up plus the thread's timer slack, which Linux sets to
-50 us so that it can batch wake-ups. A real-time node measures and sends on the tick, at the
-end of such a wait: :func:`precise_timeouts` sets its slack to :data:`TIMER_SLACK_NS`.
 """
 
 from __future__ import annotations
 
-import ctypes
 import os
 import select
-import sys
 import threading
 import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
-
-TIMER_SLACK_NS = 1000  # a real-time node's timed waits end within this of their time
-_PR_SET_TIMERSLACK = 29  # linux/prctl.h
-
-
-def precise_timeouts(slack_ns: int = TIMER_SLACK_NS) -> bool:
-    """Set the calling thread's timer slack to ``slack_ns`` (``prctl(PR_SET_TIMERSLACK)``;
-    the threads it starts later inherit it): True if set, False where it cannot be (not
-    Linux), which only makes timed waits end a little later."""
-    if not sys.platform.startswith("linux"):
-        return False
-    try:
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return False
-    return prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(slack_ns), 0, 0, 0) == 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -9,9 +9,9 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from bus.inbox import precise_timeouts
 from bus.net import net_config
 from bus.node import Node, Stop
+from bus.realtime import fifo, precise_timeouts
 from schemas import keys
 from schemas import scenario as sc
 from schemas.errors import EXIT_INTERRUPTED, NcsError, exit_code
@@ -66,6 +66,8 @@ def node_main(
         scenario = sc.load(args.scenario)
         if scenario.run.realtime:  # it measures and sends at the end of timed waits
             precise_timeouts()
+        if getattr(args, "rt_priority", None):  # before the session: its threads inherit it
+            fifo(args.rt_priority)
         names = sc.parse_loop_list(getattr(args, "loops", None))
         loops = [lp.name for lp in scenario.select(names)]
         name = host_name([scenario.loop(n) for n in loops]) if hosts_loops else ""

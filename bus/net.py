@@ -87,6 +87,13 @@ def add_network_flags(p: argparse.ArgumentParser, *, node: bool = True) -> None:
             metavar="S",
             help="wait this long at most for every node of the run to join (60)",
         )
+        p.add_argument(
+            "--rt-priority",
+            type=int,
+            metavar="N",
+            help="run this process and its threads under SCHED_FIFO at priority N (what "
+            "ncs run --rt-priority passes to the plants, controllers and scheduler)",
+        )
     p.add_argument(
         "--zenoh-config",
         metavar="JSON5",

@@ -47,6 +47,7 @@ STALL_AT = 200  # the tick whose measurement stops the controller
 STALL_TICKS = 20  # the ticks the plant measures while the controller is stopped
 BEFORE = 40  # the pre-burst level is the largest V over this many ticks
 PERIOD_S = 0.01
+ROOT_SOAK = Path(__file__).resolve().parents[1] / "scenarios" / "soak.toml"
 GRANT = re.compile(r"to the grant at t=(\d+)")
 TICKS = 600
 
@@ -193,9 +194,9 @@ def _slack_seen(kids: list, seen: dict[str, set[int]], done: threading.Event) ->
 @pytest.mark.parametrize("mode", ["realtime", "lockstep"])
 def test_a_real_time_node_waits_with_a_timer_slack_of_a_microsecond(tmp_path: Path, mode) -> None:
     """The kernel lets a timed wait end up to 50 us late (its default timer slack); a
-    real-time node's waits end on the tick (bus.inbox.precise_timeouts). Lockstep keeps the
+    real-time node's waits end on the tick (bus.realtime.precise_timeouts). Lockstep keeps the
     default. Each node's slack is read while the run goes on, from its start to its end."""
-    from bus.inbox import TIMER_SLACK_NS
+    from bus.realtime import TIMER_SLACK_NS
 
     default = int(Path("/proc/self/timerslack_ns").read_text())
     text = SCENARIO.format(ticks=100, period=PERIOD_S)
@@ -213,3 +214,93 @@ def test_a_real_time_node_waits_with_a_timer_slack_of_a_microsecond(tmp_path: Pa
             assert TIMER_SLACK_NS in values and values <= {default, TIMER_SLACK_NS}, (name, seen)
         else:
             assert values == {default}, (name, seen)
+
+
+def _fifo_allowed(priority: int) -> bool:
+    from bus.realtime import check_fifo
+    from schemas.errors import ConfigError
+
+    try:
+        check_fifo(priority)
+    except ConfigError:
+        return False
+    return True
+
+
+def _policies_seen(kids: list, seen: dict[str, set[int]], done: threading.Event) -> None:
+    """Each node process's scheduling policy (its main thread's), until the run has ended."""
+    while not done.is_set():
+        for k in kids:
+            if k.proc is not None and k.proc.poll() is None:
+                try:
+                    seen.setdefault(k.name, set()).add(os.sched_getscheduler(k.proc.pid))
+                except OSError:  # it has just ended
+                    continue
+        done.wait(0.005)
+
+
+@pytest.mark.skipif(not _fifo_allowed(1), reason="this process may not use SCHED_FIFO")
+def test_rt_priority_runs_the_control_nodes_under_sched_fifo(tmp_path: Path) -> None:
+    """--rt-priority N: the plant, controller and scheduler run under SCHED_FIFO (each sets
+    it at its start, before its session's threads exist); the recorder stays a normal
+    process. Each node's policy is read while the run goes on."""
+    scenario = sc.loads(SCENARIO.format(ticks=100, period=PERIOD_S))
+    kids: list = []
+    seen: dict[str, set[int]] = {}
+    rep = bus_run_beside(
+        lambda done: _policies_seen(kids, seen, done), scenario, tmp_path / "fifo.mcap",
+        on_start=lambda ks, _logdir: kids.extend(ks), rt_priority=1,
+    )  # fmt: skip
+    assert rep.returncode == 0, rep.message
+    assert set(seen) == {"scheduler", "plant/a", "controller/a", "recorder"}, seen
+    for name in ("scheduler", "plant/a", "controller/a"):  # the forkserver's, then FIFO
+        assert os.SCHED_FIFO in seen[name], (name, seen)
+    assert seen["recorder"] == {os.SCHED_OTHER}, seen
+
+
+def _without_fifo() -> list[str] | None:
+    """A command prefix under which SCHED_FIFO at priority 10 is not allowed: none if it is
+    not allowed here anyway, setpriv dropping CAP_SYS_NICE if we have it (and no
+    RLIMIT_RTPRIO of 10); None if neither can be had."""
+    import resource
+    import shutil
+
+    if not _fifo_allowed(10):
+        return []
+    soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    if shutil.which("setpriv") and soft != resource.RLIM_INFINITY and soft < 10:
+        return ["setpriv", "--bounding-set", "-sys_nice"]
+    return None
+
+
+@pytest.mark.skipif(_without_fifo() is None, reason="no way to run without SCHED_FIFO here")
+def test_rt_priority_where_it_is_not_allowed_fails_before_anything_starts(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "x.mcap"
+    r = subprocess.run(
+        [*_without_fifo(), sys.executable, "-m", "ncs.cli", "run", str(ROOT_SOAK), "--mode",
+         "realtime", "--ticks", "10", "--rt-priority", "10", "--out", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert "--rt-priority 10: this process may not use SCHED_FIFO" in r.stderr, r.stderr
+    assert "ulimit -r" in r.stderr and not out.exists()
+    assert "processes" not in r.stdout + r.stderr  # no first line: nothing was started
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--mode", "lockstep", "--rt-priority", "5"], "--rt-priority is for real-time runs"),
+        (["--mode", "realtime", "--rt-priority", "0"], "--rt-priority 0: SCHED_FIFO takes 1..99"),
+    ],
+)
+def test_rt_priority_out_of_place_is_a_usage_error(tmp_path, capsys, argv, says) -> None:
+    from ncs import cli
+
+    out = tmp_path / "x.mcap"
+    assert cli.main(["run", str(ROOT_SOAK), "--ticks", "5", "--out", str(out), *argv]) == 2
+    assert says in capsys.readouterr().err
+    assert not out.exists()

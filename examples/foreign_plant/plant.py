@@ -191,7 +191,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--credentials")
     p.add_argument("--exit-with-parent", action="store_true")
     p.add_argument("--ready-timeout", type=float, default=60.0)
+    p.add_argument("--rt-priority", type=int)  # ncs run --rt-priority: SCHED_FIFO at N
     args = p.parse_args(argv)
+    if args.rt_priority:  # before the session, whose threads inherit it
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.rt_priority))
     with open(args.scenario, "rb") as f:
         scenario = tomllib.load(f)
     names = args.loops.split(",")

@@ -64,6 +64,14 @@ def register(sub) -> None:
         "it only takes time nothing else wants)",
     )
     p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="real time: run the plants, controllers and scheduler under SCHED_FIFO at "
+        "priority N (1-99; the recorder stays a normal process); needs CAP_SYS_NICE or "
+        "`ulimit -r` >= N, checked before anything starts",
+    )
+    p.add_argument(
         "--no-auth",
         action="store_true",
         help="let any process that reaches the run's endpoints join it (default: every "
@@ -236,6 +244,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 keep_logs=args.keep_logs,
                 sealed=not args.no_auth,
                 warm=not args.no_warm,
+                rt_priority=args.rt_priority,
             ),
             on_start=lambda kids, logdir: _started(scenario, kids, logdir, args),
         )

@@ -37,6 +37,7 @@ from pathlib import Path
 
 from bus.credentials import Credentials
 from bus.net import NetConfig, free_port, open_session
+from bus.realtime import check_fifo
 from ncs.launch import forkserver
 from ncs.launch.forkserver import NodeProcess
 from ncs.launch.plan import Child, LaunchOptions, check_size, plan
@@ -138,6 +139,13 @@ def launch(
     """Run ``scenario`` (resolved: :func:`schemas.scenario.with_settings`) as processes."""
     run_id = keys.check_run_id(run_id or keys.new_run_id())
     options = options or LaunchOptions()
+    if options.rt_priority is not None:  # before anything starts: may the nodes use it?
+        if not scenario.run.realtime:
+            raise ConfigError(
+                "--rt-priority is for real-time runs (--mode realtime): in lockstep no node "
+                "waits for a clock"
+            )
+        check_fifo(options.rt_priority)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     t_start = time.monotonic()

@@ -65,6 +65,7 @@ class LaunchOptions:
     env: Mapping[str, str] = field(default_factory=dict)  # for the node processes
     sealed: bool = True  # peer mode: the run's own credentials for every session (--open: no)
     warm: bool = True  # real time: an idle-priority spinner per CPU (ncs.launch.warm)
+    rt_priority: int | None = None  # plants, controllers, scheduler under SCHED_FIFO at this
 
 
 def _node_argv(module: str, scenario_path: str, run_id: str, net: NetConfig,
@@ -92,6 +93,8 @@ def plan(
     ext = parse_external(options.external, names)
 
     def argv(module: str, extra: list[str]) -> list[str]:
+        if options.rt_priority and module != "recorder":  # the recorder is off the path
+            extra = [*extra, "--rt-priority", str(options.rt_priority)]
         return _node_argv(module, scenario.path, run_id, net, options, extra)
 
     rec = ["--out", str(out)]
