@@ -34,9 +34,10 @@ class Clock:
     def realtime(self) -> bool:
         return self.period_ns > 0
 
-    def start(self) -> None:
-        self.t0_ns = time.monotonic_ns()
-        self.t0_wall_ns = time.time_ns()
+    def start(self, lead_ns: int = 0) -> None:
+        """Tick 0 starts ``lead_ns`` from now."""
+        self.t0_ns = time.monotonic_ns() + lead_ns
+        self.t0_wall_ns = time.time_ns() + lead_ns
 
     def wall_ns(self, mono_ns: int) -> int:
         """A monotonic time on the wall clock, with the offset read at the start."""

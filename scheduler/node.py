@@ -56,6 +56,9 @@ from schemas.versions import versions
 log = logging.getLogger(__name__)
 
 HEARTBEAT_S = 0.5  # the RUNNING status (with the tick every loop has reached) this often
+# real time: tick 0 starts this long after the RunStart, so that the first Advances (sent at
+# once) reach the plants before it and x(0) is measured on the tick like every other x(t)
+REALTIME_LEAD_NS = 20_000_000
 
 
 class SchedulerRun:
@@ -279,7 +282,7 @@ class SchedulerRun:
             ),
         )
         reason, detail = "completed", ""
-        clock.start()
+        clock.start(REALTIME_LEAD_NS if clock.realtime else 0)
         try:
             if clock.realtime:
                 self.run_realtime()
