@@ -234,11 +234,26 @@ class Node:
         """Send ``data`` on ``key`` as it is: neither recorded nor counted."""
         pub = self._pubs.get(key)
         if pub is None:
-            # BLOCK, not the default DROP: a full queue must slow us down, never lose a message
-            pub = self._pubs[key] = self.session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK
-            )
+            pub = self._publisher(key)
         pub.put(data)
+
+    def _publisher(self, key: str) -> Any:
+        # BLOCK, not the default DROP: a full queue must slow us down, never lose a message
+        pub = self._pubs[key] = self.session.declare_publisher(
+            key, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        return pub
+
+    def will_publish(self, keys_: Iterable[str]) -> None:
+        """Declare now the publishers of ``keys_`` and of this node's batch key of each of
+        their kinds, not at their first message: in real time that comes out of a tick."""
+        for key in keys_:
+            if key not in self._pubs:
+                self._publisher(key)
+            kind = keys.batch_kind_of(key)
+            batch_key = keys.batch(self.run_id, kind, self.node) if kind else None
+            if batch_key is not None and batch_key not in self._pubs:
+                self._publisher(batch_key)
 
     def publish(self, key: str, msg: Any) -> None:
         """Send ``msg`` on ``key`` (in a batch inside :meth:`batching`), record it, count it."""

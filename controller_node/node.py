@@ -55,6 +55,7 @@ def serve(
     for lp in hosted:
         node.subscribe(keys.measurement(run_id, lp.name), Measurement)
     node.subscribe(keys.run_stop(run_id), RunStop)
+    node.will_publish(k_reply.values())
     node.watch()
     node.join(scenario, [f"controller/{lp.name}" for lp in hosted])
     node.need({"scheduler"})

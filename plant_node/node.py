@@ -50,6 +50,7 @@ class PlantNode:
         for lp in hosted:
             node.subscribe(keys.advance(run_id, lp.name), Advance)
         node.subscribe(keys.run_stop(run_id), RunStop)
+        node.will_publish(self.k_meas.values())
 
     def on_advance(self, adv: Advance) -> None:
         plant = self.plants[adv.loop]

@@ -253,6 +253,7 @@ class SchedulerRun:
 
     def wait_ready(self, timeout_s: float) -> None:
         """Join the run, then wait until every node has seen every other (all ready)."""
+        self.node.will_publish(self.k_advance)
         self.node.join(self.scenario, timeout_s=timeout_s)
         deadline = time.monotonic() + timeout_s
         while not self.need_ready <= self.node.alive:
