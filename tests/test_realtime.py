@@ -176,18 +176,21 @@ def test_a_stalled_controller_does_not_make_misses_cascade(tmp_path: Path) -> No
     )
 
 
-def _slack_seen(kids: list, seen: dict[str, set[int]], done: threading.Event) -> None:
-    """Read each node process's timer slack (/proc/PID/timerslack_ns, its main thread's)
-    until the run has ended."""
+def _sample_nodes(read, kids: list, seen: dict[str, set[int]], done: threading.Event) -> None:
+    """``read(pid)`` of each node process of the run (``kids``, as they start) into
+    ``seen[name]``, over and over until the run has ended."""
     while not done.is_set():
         for k in kids:
             if k.proc is not None and k.proc.poll() is None:
                 try:
-                    text = Path(f"/proc/{k.proc.pid}/timerslack_ns").read_text()
+                    seen.setdefault(k.name, set()).add(read(k.proc.pid))
                 except OSError:  # it has just ended
                     continue
-                seen.setdefault(k.name, set()).add(int(text))
         done.wait(0.005)
+
+
+def _timer_slack(pid: int) -> int:  # its main thread's
+    return int(Path(f"/proc/{pid}/timerslack_ns").read_text())
 
 
 @pytest.mark.skipif(not Path("/proc/self/timerslack_ns").exists(), reason="Linux only")
@@ -204,9 +207,11 @@ def test_a_real_time_node_waits_with_a_timer_slack_of_a_microsecond(tmp_path: Pa
     kids: list = []
     seen: dict[str, set[int]] = {}
     rep = bus_run_beside(
-        lambda done: _slack_seen(kids, seen, done), scenario, tmp_path / "slack.mcap",
+        lambda done: _sample_nodes(_timer_slack, kids, seen, done),
+        scenario,
+        tmp_path / "slack.mcap",
         on_start=lambda ks, _logdir: kids.extend(ks),
-    )  # fmt: skip
+    )
     assert rep.returncode == 0, rep.message
     assert set(seen) == {"scheduler", "plant/a", "controller/a", "recorder"}, seen
     for name, values in seen.items():
@@ -227,18 +232,6 @@ def _fifo_allowed(priority: int) -> bool:
     return True
 
 
-def _policies_seen(kids: list, seen: dict[str, set[int]], done: threading.Event) -> None:
-    """Each node process's scheduling policy (its main thread's), until the run has ended."""
-    while not done.is_set():
-        for k in kids:
-            if k.proc is not None and k.proc.poll() is None:
-                try:
-                    seen.setdefault(k.name, set()).add(os.sched_getscheduler(k.proc.pid))
-                except OSError:  # it has just ended
-                    continue
-        done.wait(0.005)
-
-
 @pytest.mark.skipif(not _fifo_allowed(1), reason="this process may not use SCHED_FIFO")
 def test_rt_priority_runs_the_control_nodes_under_sched_fifo(tmp_path: Path) -> None:
     """--rt-priority N: the plant, controller and scheduler run under SCHED_FIFO (each sets
@@ -248,9 +241,12 @@ def test_rt_priority_runs_the_control_nodes_under_sched_fifo(tmp_path: Path) -> 
     kids: list = []
     seen: dict[str, set[int]] = {}
     rep = bus_run_beside(
-        lambda done: _policies_seen(kids, seen, done), scenario, tmp_path / "fifo.mcap",
-        on_start=lambda ks, _logdir: kids.extend(ks), rt_priority=1,
-    )  # fmt: skip
+        lambda done: _sample_nodes(os.sched_getscheduler, kids, seen, done),
+        scenario,
+        tmp_path / "fifo.mcap",
+        on_start=lambda ks, _logdir: kids.extend(ks),
+        rt_priority=1,
+    )
     assert rep.returncode == 0, rep.message
     assert set(seen) == {"scheduler", "plant/a", "controller/a", "recorder"}, seen
     for name in ("scheduler", "plant/a", "controller/a"):  # the forkserver's, then FIFO
