@@ -25,6 +25,25 @@ FOXGLOVE_WAIT_S = 120.0  # --foxglove: how long tick 0 waits for a client by def
 JOIN_S = 60.0  # how long nodes wait for each other to join (bus.node's default)
 
 
+def _add_realtime_flags(p: argparse.ArgumentParser) -> None:
+    """What a real-time run asks of the machine: spinners (on by default), a priority."""
+    p.add_argument(
+        "--no-warm",
+        action="store_true",
+        help="real time: no idle-priority spinner per CPU (by default one keeps each CPU "
+        "from halting between ticks, so that a message does not wait for a CPU to wake up; "
+        "it only takes time nothing else wants)",
+    )
+    p.add_argument(
+        "--rt-priority",
+        type=int,
+        metavar="N",
+        help="real time: run the plants, controllers and scheduler under SCHED_FIFO at "
+        "priority N (1-99; the recorder stays a normal process); needs CAP_SYS_NICE or "
+        "`ulimit -r` >= N, checked before anything starts",
+    )
+
+
 def register(sub) -> None:
     p = sub.add_parser(
         "run",
@@ -56,21 +75,7 @@ def register(sub) -> None:
         "embedded Zenoh router the nodes join as clients (a star: one link per node)",
     )
     p.add_argument("--run-id", help="run id (default: a new unique one)")
-    p.add_argument(
-        "--no-warm",
-        action="store_true",
-        help="real time: no idle-priority spinner per CPU (by default one keeps each CPU "
-        "from halting between ticks, so that a message does not wait for a CPU to wake up; "
-        "it only takes time nothing else wants)",
-    )
-    p.add_argument(
-        "--rt-priority",
-        type=int,
-        metavar="N",
-        help="real time: run the plants, controllers and scheduler under SCHED_FIFO at "
-        "priority N (1-99; the recorder stays a normal process); needs CAP_SYS_NICE or "
-        "`ulimit -r` >= N, checked before anything starts",
-    )
+    _add_realtime_flags(p)
     p.add_argument(
         "--no-auth",
         action="store_true",
