@@ -12,8 +12,6 @@ is flushed here. Every other command ends the usual way.
 
 from __future__ import annotations
 
-import logging
-import os
 import sys
 
 
@@ -32,11 +30,7 @@ def entry() -> None:
 
     code = main()
     if run:
-        logging.shutdown()
-        for stream in (sys.stdout, sys.stderr):
-            try:
-                stream.flush()
-            except (OSError, ValueError):  # a closed pipe: nothing more to say to it
-                pass
-        os._exit(code)
+        from ncs.launch.forkserver import leave_now
+
+        leave_now(code)
     sys.exit(code)

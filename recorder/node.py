@@ -82,7 +82,7 @@ class RecorderRun:
     def record(self) -> None:
         """Write what arrives until the run is over (see the module's docstring)."""
         node, rec = self.node, self.rec
-        last_flush = self.last_item = time.monotonic()
+        last_flush = last_item = time.monotonic()
         ending_by: float | None = None  # once the run is over: the bound of the wait
         while True:
             if node.inbox.bytes > BACKLOG_BUDGET_BYTES:
@@ -100,7 +100,7 @@ class RecorderRun:
                 ending_by = time.monotonic() + INTERRUPTED_GRACE_S
                 continue
             if item is not None:
-                self.last_item = time.monotonic()
+                last_item = time.monotonic()
                 who = rec.on_batch(*item)
                 if who is not None:
                     self.ack(who)
@@ -110,7 +110,7 @@ class RecorderRun:
                 last_flush = now
             if ending_by is None and (rec.stop is not None or self.gone("scheduler")):
                 ending_by = now + STALL_S
-            quiet = now - self.last_item >= POLL_S
+            quiet = now - last_item >= POLL_S
             if ending_by is not None and self.over(quiet, now, ending_by):
                 return
 

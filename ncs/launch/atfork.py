@@ -23,9 +23,9 @@ from __future__ import annotations
 import atexit
 import os
 import signal
-import sys
 
 from bus.lifecycle import STOP_SIGNALS
+from ncs.launch.forkserver import leave_now
 
 
 def _hold_stop_signals() -> None:
@@ -34,12 +34,5 @@ def _hold_stop_signals() -> None:
 
 os.register_at_fork(after_in_child=_hold_stop_signals)
 
-
-def _leave_now() -> None:
-    for stream in (sys.stdout, sys.stderr):
-        if stream is not None:
-            stream.flush()
-    os._exit(0)
-
-
-atexit.register(_leave_now)  # the last registered runs first: the server's teardown skipped
+# the last registered runs first: the server's teardown is skipped
+atexit.register(leave_now, 0)

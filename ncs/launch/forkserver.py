@@ -15,11 +15,13 @@ another host behaves identically.
 from __future__ import annotations
 
 import importlib
+import logging
 import multiprocessing
 import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 PRELOAD = [
     "ncs.launch.atfork",  # first: a node's stop signals held from its fork on
@@ -62,6 +64,21 @@ def _child(module: str, argv: list[str], log_path: str, env: dict[str, str], tit
     sys.argv = [module, *argv]
     main = importlib.import_module(module).main
     sys.exit(main(argv))
+
+
+def leave_now(code: int) -> NoReturn:
+    """Exit with ``code`` without the interpreter's teardown (finalising CasADi, NumPy,
+    protobuf and Zenoh takes tens of milliseconds): logging and the standard streams are
+    flushed first, and nothing else is closed, so only a process that holds no open file of
+    its own may leave this way (the forkserver at its end, ``ncs run``'s launcher)."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            if stream is not None:
+                stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more to say to it
+            pass
+    os._exit(code)
 
 
 def stop_forkserver() -> None:
