@@ -159,12 +159,12 @@ def version_text() -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    word = next((a for a in argv if not a.startswith("-")), None)
+    word = next((a for a in argv if not a.startswith("-")), None)  # as ncs.entry.subcommand
     parser = build_parser(word if word in COMMANDS else "")
     if not [a for a in argv if a not in ("-v", "-vv", "-q", "--verbose", "--quiet")]:
         parser.print_help()  # bare `ncs`: what it can do, not an error
         return 0
-    _suggest_command(parser, argv)
+    _suggest_command(parser, word)
     args = parser.parse_args(argv)
     level = logging.ERROR if args.quiet else logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
@@ -181,11 +181,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 141
 
 
-def _suggest_command(parser: argparse.ArgumentParser, argv: list[str]) -> None:
+def _suggest_command(parser: argparse.ArgumentParser, word: str | None) -> None:
     """A mistyped sub-command: the usage error with the closest one (exit 2)."""
     from schemas.names import did_you_mean
 
-    word = next((a for a in argv if not a.startswith("-")), None)
     if word is not None and word not in COMMANDS:
         hint = did_you_mean(word, list(COMMANDS))
         parser.error(f"no command {word!r}{hint} (commands: {', '.join(COMMANDS)})")
