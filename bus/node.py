@@ -122,6 +122,7 @@ class RecordedLog(logging.Handler):
 
 # batch kind -> the role that receives its messages, each process a loop or a group of them
 _BATCH_TO = {"advance": "plant", "measurement": "controller"}
+_UNKNOWN = object()  # not in the destination cache yet
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,7 +171,8 @@ class Node:
         self._batch_kind: dict[str, str | None] = {}  # key -> its batch kind (cache)
         self._hosts: dict[str, dict[str, str]] = {}  # role -> loop -> the node hosting it
         self._hosts_from = 0  # how many tokens _hosts was learnt from
-        self._dest: dict[str, str] = {}  # key -> the node it goes to, "" if not known (cache)
+        # key -> the node it goes to ("" if not known; None: a node hosting only its loop)
+        self._dest: dict[str, str | None] = {}
         self._batch_filters: dict[str, EntryFilter] = {}
         self._ack: RecordAck | None = None
         self._log_handler: RecordedLog | None = None
@@ -310,23 +312,27 @@ class Node:
             return
         self._batch = []
         self._learn_hosts()
-        by_dest: dict[tuple[str, str], list[tuple[str, bytes]]] = {}
+        by_dest: dict[tuple[str, str | None], list[tuple[str, bytes]]] = {}
         for kind, key, data in held:
-            dest = self._dest.get(key)
-            if dest is None:
+            dest = self._dest.get(key, _UNKNOWN)
+            if dest is _UNKNOWN:
                 dest = self._dest[key] = self._destination(kind, key)
             by_dest.setdefault((kind, dest), []).append((key, data))
-        for (kind, _), items in by_dest.items():
-            if len(items) == 1:
-                self.put(*items[0])
+        for (kind, dest), items in by_dest.items():
+            if len(items) == 1 or dest is None:
+                for item in items:
+                    self.put(*item)
             else:
                 batch = _BatchPb(entries=[{"key": k, "payload": d} for k, d in items])
                 self.put(keys.batch(self.run_id, kind, self.node), batch.SerializeToString())
 
-    def _destination(self, kind: str, key: str) -> str:
+    def _destination(self, kind: str, key: str) -> str | None:
         """The node a message of batch ``kind`` on ``key`` goes to: a Batch holds the entries
         for one process only, so that no process wakes for a batch with nothing for it ("" if
-        not known: one batch, as for replies, which all go to the scheduler)."""
+        not known: one batch, as for replies, which all go to the scheduler). None for a
+        process that hosts only this loop: every process of the kind would wake for a Batch,
+        so its messages go on their own keys, even two of them (a loop's advance to the lead
+        bound and the next, sent together)."""
         role = _BATCH_TO.get(kind)
         if role is None:
             return ""
@@ -334,7 +340,8 @@ class Node:
             loop = keys.parse(key)[2]
         except ProtocolError:
             return ""
-        return self._hosts.get(role, {}).get(loop or "", "")
+        dest = self._hosts.get(role, {}).get(loop or "", "")
+        return None if dest and dest == f"{role}/{loop}" else dest
 
     def _learn_hosts(self) -> None:
         """Which process hosts which loop, from the tokens seen so far (:meth:`watch`; again

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -108,6 +109,31 @@ def test_a_batch_goes_to_one_process_the_hosts_its_tokens_show() -> None:
     }
     foreign = loop_hosts(CTX, {"plant/bench-rig", "plant/loop-a", "plant/loop-b"}, "plant")
     assert foreign["loop-a"] == "plant/loop-a" and foreign["loop-b"] == "plant/loop-b"
+
+
+def test_two_messages_for_a_process_of_one_loop_go_on_their_own_keys() -> None:
+    """A loop at the lead bound gets its advance to the bound and the next in one batching
+    block. Before, those two went as a Batch, which every plant receives (CI, 2026-12-20:
+    an observer of paper.toml without --group saw five of them in 100 ticks). Now they go
+    on the loop's key; a group process still gets one Batch of its loops' advances."""
+    from bus.net import NetConfig
+    from bus.node import Node
+
+    tokens = {"scheduler", "plant/loop-a", "plant/group-1-2", "plant/loop-b", "plant/loop-c"}
+    with Node(role="scheduler", name="", run_id=RUN, net=NetConfig()) as node:
+        node.context, node.members.alive = CTX, tokens
+        sent: list[str] = []
+        node.put = lambda key, data: sent.append(key)  # what leaves, in order
+        adv = m.Advance(loop=0, t_apply=0, t=1, granted=False, stamp_ns=1)
+        with node.batching():
+            for name, t in (("loop-a", 1), ("loop-a", 2), ("loop-b", 1), ("loop-c", 1)):
+                loop = CTX.loops[name].index
+                node.publish(keys.advance(RUN, name), replace(adv, loop=loop, t=t))
+    assert sent == [
+        keys.advance(RUN, "loop-a"),
+        keys.advance(RUN, "loop-a"),
+        keys.batch(RUN, "advance", "scheduler"),
+    ]
 
 
 @pytest.mark.integration
