@@ -32,6 +32,7 @@ next grant starts it.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,6 +94,35 @@ class Policy:
     def on_grant(
         self, t: int, x: np.ndarray, *, deadline_ns: int | None = None
     ) -> Decision:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def prime(self, x0: np.ndarray, grants: int) -> None:
+        """Build now what a solve builds on first need, so that a run's first solves do not
+        build it inside their ticks: every soft problem and guard rollout of this policy,
+        then the condensed solver's faces of a nominal run's states. That run makes the
+        first ``grants`` decisions from ``x0`` (every tick granted, the model's prediction
+        as the next state) on a twin of this policy which shares those caches and nothing
+        else: its plan and blocks are its own, so this policy decides what it would have
+        decided unprimed (a cache holds what is computed from the problem alone;
+        tests/test_algorithms.py checks the replies bit for bit)."""
+        problems = self.problems()
+        for ocp in problems:
+            if ocp.contraction:
+                self._soft(ocp)
+        self.guard.prime({ocp.H for ocp in problems})
+        twin = copy.copy(self)
+        g = NumericFunction(self.model.g)
+        x = np.asarray(x0, dtype=float)
+        for t in range(grants):
+            twin.on_grant(t, x)
+            tail = twin._tail(t)
+            u = tail[0] if tail is not None else np.zeros(self.loop.m)
+            x = g.first(x, u, float(t))
+            if not np.isfinite(x).all():
+                return
+
+    def problems(self) -> list[Ocp]:  # pragma: no cover - abstract
+        """The OCPs this policy solves (without the soft twins)."""
         raise NotImplementedError
 
     def _warm(self, t: int, H: int) -> np.ndarray | None:
@@ -197,6 +227,9 @@ class Algorithm1(Policy):
         super().__init__(loop, solver=solver, deadlines=deadlines)
         self.ocp1 = self._ocp(loop.M, contraction=True, name="OCP-1")
 
+    def problems(self) -> list[Ocp]:
+        return [self.ocp1]
+
     def on_grant(self, t: int, x: np.ndarray, *, deadline_ns: int | None = None) -> Decision:
         if not self._new_block(t, x):
             return Decision(t=t, u=None, status=SolveStatus.UNSPECIFIED, solution=None)
@@ -214,6 +247,9 @@ class Algorithm2(Policy):
             for h in range(1, M + 1)
         }
 
+    def problems(self) -> list[Ocp]:
+        return list(self.ocps.values())
+
     def on_grant(self, t: int, x: np.ndarray, *, deadline_ns: int | None = None) -> Decision:
         new = self._new_block(t, x)
         h = self.loop.M - (t - self.t_block)
@@ -227,6 +263,9 @@ class Algorithm3(Policy):
     def __init__(self, loop: LoopSpec, *, solver: str = "sqp", deadlines: bool = False) -> None:
         super().__init__(loop, solver=solver, deadlines=deadlines)
         self.ocp3 = self._ocp(loop.N, contraction=False, name="OCP-3")
+
+    def problems(self) -> list[Ocp]:
+        return [self.ocp3]
 
     def on_grant(self, t: int, x: np.ndarray, *, deadline_ns: int | None = None) -> Decision:
         sol = self.ocp3.solve(x, t=t, warm=self._warm(t, self.loop.N), deadline_ns=deadline_ns)

@@ -36,6 +36,12 @@ class ControllerLoop:
         self.loop = loop
         self.policy = make_policy(loop, solver=solver, deadlines=deadlines)
 
+    def prime(self) -> None:
+        """Solve the first two blocks of a nominal run once, before the run (real time: the
+        first solves of a loop built its solver's caches inside their ticks; see
+        :meth:`~controller_node.algorithms.Policy.prime`)."""
+        self.policy.prime(np.asarray(self.loop.x0, dtype=float), 2 * self.loop.M)
+
     def on_measurement(self, meas: Measurement, stamp_ns: int) -> ControllerReply:
         deadline = None
         if meas.solve_deadline_ns:  # the wall-clock deadline on this process's perf counter

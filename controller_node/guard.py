@@ -20,6 +20,7 @@ so only its finiteness is checked, and most plans cost no prediction at all.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import casadi as ca
@@ -59,6 +60,12 @@ class PlanGuard:
         out = self._rollout(u.shape[0])(x, u.reshape(-1), float(t))
         v = float(out["v_end"][0])
         return v if np.isfinite(out["x"]).all() and math.isfinite(v) else math.inf
+
+    def prime(self, lengths: Iterable[int]) -> None:
+        """Build now the rollouts of plans of these lengths (each is a CasADi function,
+        otherwise built by the first check that needs it)."""
+        for L in lengths:
+            self._rollout(L)
 
     def fallback(self, tail: np.ndarray | None, last: np.ndarray | None, L: int) -> np.ndarray:
         """The fallback's ``L`` inputs: the tail (if any) continued by the underrun rule."""

@@ -50,6 +50,9 @@ def serve(
     hosted = [scenario.loop(n) for n in loops]
     realtime = scenario.run.realtime
     ctrls = {lp.index: ControllerLoop(lp, solver=solver, deadlines=realtime) for lp in hosted}
+    if realtime:  # the first solves of a loop, not inside its first ticks
+        for ctrl in ctrls.values():
+            ctrl.prime()
     k_reply = {lp.index: keys.reply(run_id, lp.name) for lp in hosted}
     node.context = RunContext.of(scenario, run_id=run_id)
     for lp in hosted:

@@ -15,7 +15,7 @@ import subprocess
 import sys
 import tomllib
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -597,3 +597,90 @@ def test_a_measurement_past_its_solve_deadline_is_cut_by_the_controller():
     )
     r = ctrl.on_measurement(in_time, time.time_ns())
     assert r.kind == ReplyKind.SEQUENCE and r.stats.status == SolveStatus.OPTIMAL
+
+
+# ----------------------------------------------------------------------------- priming
+
+CUBIC = """
+[run]
+ticks = 60
+[channel]
+schedule = "round-robin"
+[models.cubic]
+kind = "expr"
+m = 1
+f = ["x0 + 0.1*x1", "x1 + 0.1*x0 - 0.05*x1^3 + 0.1*u0"]
+[[loops]]
+name = "c1"
+model = "cubic"
+x0 = [1.0, -0.5]
+P = [[2.0, 0.5], [0.5, 1.0]]
+c = 0.9
+algorithm = {alg}
+M = 3
+N = 5
+u_min = [-0.5]
+u_max = [0.5]
+"""
+
+
+def _shipped_and_cubic():
+    for path in sorted((ROOT / "scenarios").glob("*.toml")):
+        yield pytest.param(sc.load(path), path.stem == "soak", id=path.stem)
+    for alg in (1, 2, 3):
+        yield pytest.param(sc.loads(CUBIC.format(alg=alg)), False, id=f"cubic-alg{alg}")
+
+
+def _untimed(reply: ControllerReply) -> ControllerReply:
+    """``reply`` without its solver's times, the one thing two identical solves differ in."""
+    if reply.stats is None:
+        return reply
+    return replace(reply, stats=replace(reply.stats, solve_time_ns=0, starts_time_ns=0))
+
+
+@pytest.mark.parametrize(("scenario", "builds"), list(_shipped_and_cubic()))
+def test_a_primed_controller_replies_bit_for_bit_as_an_unprimed_one(scenario, builds, monkeypatch):
+    """A real-time controller primes each loop before the run (the first solves built the
+    condensed faces, the guard's rollouts and the soft problems inside their ticks). Its
+    replies over the first ticks of every shipped scenario and of a nonlinear loop under
+    each algorithm are those of an unprimed controller, to the byte. In soak.toml (inputs
+    boxed) priming builds faces, rollouts and soft problems; elsewhere the first solves
+    need none, and priming only runs each code path once."""
+    import ncs.inprocess as inprocess
+    from controller_node import qcqp
+    from controller_node.core import ControllerLoop
+    from controller_node.qcqp import CondensedOcp
+
+    primed: list[int] = []  # what priming built, per loop
+
+    def controllers(prime: bool):
+        class Controller(ControllerLoop):  # as in a real-time run: timed solvers
+            def __init__(self, loop, **kw) -> None:
+                super().__init__(loop, **kw, deadlines=True)
+                if prime:
+                    before = _cached(self.policy)
+                    self.prime()
+                    primed.append(_cached(self.policy) - before)
+
+        return Controller
+
+    def _cached(policy) -> int:
+        faces = sum(
+            len(o._cq._faces)
+            for o in vars(policy).values()
+            if isinstance(o, Ocp) and isinstance(o._cq, CondensedOcp)
+        )
+        faces += sum(len(o._cq._faces) for o in getattr(policy, "ocps", {}).values() if o._cq)
+        return faces + len(policy.guard._rollouts) + len(policy._softs)
+
+    replies = {}
+    short = sc.with_settings(scenario, {"run.ticks": min(120, scenario.run.ticks)})
+    for prime in (False, True):
+        qcqp._shared.cache_clear()  # the faces are shared in a process: each run starts cold
+        monkeypatch.setattr(inprocess, "ControllerLoop", controllers(prime))
+        res = simulate(short, clock_ns=lambda: 0)
+        replies[prime] = [encode(_untimed(r)) for lp in res.loops.values() for r in lp.replies]
+    assert replies[True] == replies[False]
+    assert len(primed) == len(short.loops)
+    if builds:
+        assert sum(primed) > 0, primed  # loops of one model share their faces
