@@ -32,6 +32,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import sys
 import threading
 import time
 from collections import Counter, deque
@@ -177,6 +178,7 @@ class Node:
         self._ack: RecordAck | None = None
         self._log_handler: RecordedLog | None = None
         self.finished = False  # finish() published the final status
+        self._modules: set[str] | None = None  # real time: the modules loaded when it joined
 
     # -- life cycle
 
@@ -385,6 +387,13 @@ class Node:
         signal came); True when the recorder confirmed that it holds everything."""
         if self.records.error:  # said before the final status, which counts the line
             log.error("%s", self.records.error)
+        if self._modules is not None and (late := sorted(set(sys.modules) - self._modules)):
+            log.warning(
+                "%s imported during the run, inside a tick (the first use of a module that "
+                "is imported on first need; import it at start-up): %s",
+                self.node,
+                ", ".join(late),
+            )
         self.status(state, detail)
         self.finished = True
         if isinstance(self.records, LocalRecords):
@@ -429,6 +438,8 @@ class Node:
         if self.node not in names:  # a process hosting several loops: its own name too
             self.members.token(self.node)
         self.members.join(scenario, names, timeout_s, self.check_stop, self._take)
+        if scenario.run.realtime:  # what is imported from now on is imported inside a tick
+            self._modules = set(sys.modules)
 
     def watch(self, needed: Iterable[str] = ()) -> None:
         """Follow the run's liveliness tokens: :meth:`next` keeps :attr:`alive` and raises

@@ -39,7 +39,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 
-import numpy as np
+from numpy.random import Generator, default_rng
 
 from scheduler.impairments import SHARED_CHAIN, GilbertElliott, delay_ticks, winners
 from schemas.messages import (
@@ -152,7 +152,7 @@ class ChannelCore:
         sent = f"sequence of loop {seq.loop} sent at t={seq.t_sent}"
         if (lost := self._preempted(seq.loop, seq.t_sent)) is not None:
             return [event(t, stamp_ns, seq.loop, ChannelEventKind.PREEMPTED, f"{sent} {lost}")]
-        rng = np.random.default_rng([self.seed, IMPAIRMENT_STREAM, seq.loop, seq.t_sent])
+        rng = default_rng([self.seed, IMPAIRMENT_STREAM, seq.loop, seq.t_sent])
         if (why := self._dropped(seq.loop, seq.t_sent, rng)) is not None:
             return [event(t, stamp_ns, seq.loop, ChannelEventKind.DROP, f"{sent} dropped{why}")]
         drawn = self._delay(seq.loop, rng)
@@ -190,7 +190,7 @@ class ChannelCore:
             f"{sp.capacity} shared by priority among {len(granted)} granted)"
         )
 
-    def _dropped(self, loop: int, t: int, rng: np.random.Generator) -> str | None:
+    def _dropped(self, loop: int, t: int, rng: Generator) -> str | None:
         """Loss: None if the sequence gets through, else the words after "dropped"."""
         chain = self._chains[loop]
         if chain is None:
@@ -202,7 +202,7 @@ class ChannelCore:
             return f" (Gilbert-Elliott, {'bad' if bad else 'good'} state)"
         return None
 
-    def _delay(self, loop: int, rng: np.random.Generator) -> int:
+    def _delay(self, loop: int, rng: Generator) -> int:
         spec = self.spec.delay_of(loop)
         if spec is not None:
             return delay_ticks(spec, rng.random())

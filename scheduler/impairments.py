@@ -21,6 +21,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.random import default_rng
 
 from schemas.scenario import DelaySpec, LossSpec
 
@@ -59,12 +60,12 @@ class GilbertElliott:
         self._block = b
 
     def _uniforms(self, b: int) -> np.ndarray:
-        rng = np.random.default_rng([self.seed, CHAIN_STREAM, self.key, b])
+        rng = default_rng([self.seed, CHAIN_STREAM, self.key, b])
         return rng.random(BLOCK)
 
     def _start_of_first(self) -> bool:
         sp = self.spec
-        rng = np.random.default_rng([self.seed, CHAIN_STREAM, self.key, 1 << 40])
+        rng = default_rng([self.seed, CHAIN_STREAM, self.key, 1 << 40])
         return bool(rng.random() < sp.p_good_bad / (sp.p_good_bad + sp.p_bad_good))
 
     def _step_block(self, b: int) -> tuple[np.ndarray, bool]:
@@ -99,7 +100,7 @@ def winners(
     ``t``: highest priority first, ties in an order drawn from ``(seed, t)``."""
     if len(granted) <= capacity:
         return frozenset(granted)
-    draw = np.random.default_rng([seed, CONTENTION_STREAM, t]).random(len(granted)).tolist()
+    draw = default_rng([seed, CONTENTION_STREAM, t]).random(len(granted)).tolist()
     prio = [priority[i] if i < len(priority) else 0 for i in granted]
     order = sorted(range(len(granted)), key=lambda k: (-prio[k], draw[k]))
     return frozenset(granted[k] for k in order[:capacity])

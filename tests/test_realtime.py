@@ -39,6 +39,7 @@ from bus.net import NetConfig, free_port, open_session
 from ncs.inprocess import simulate
 from schemas import keys
 from schemas import scenario as sc
+from schemas.foxglove import Log as FoxgloveLog
 from schemas.messages import ChannelEventKind, Measurement, NodeStatus, decode
 
 pytestmark = pytest.mark.integration
@@ -198,7 +199,12 @@ def _timer_slack(pid: int) -> int:  # its main thread's
 def test_a_real_time_node_waits_with_a_timer_slack_of_a_microsecond(tmp_path: Path, mode) -> None:
     """The kernel lets a timed wait end up to 50 us late (its default timer slack); a
     real-time node's waits end on the tick (bus.realtime.precise_timeouts). Lockstep keeps the
-    default. Each node's slack is read while the run goes on, from its start to its end."""
+    default. Each node's slack is read while the run goes on, from its start to its end.
+
+    And no real-time node imports a module once it has joined: the scheduler's first reply
+    imported numpy.random (17 ms inside tick 1 or 2; the first ticks' deliveries went out
+    late and the plants' samples waited for them). A node logs, and so records, what it
+    imported during the run."""
     from bus.realtime import TIMER_SLACK_NS
 
     default = int(Path("/proc/self/timerslack_ns").read_text())
@@ -219,6 +225,9 @@ def test_a_real_time_node_waits_with_a_timer_slack_of_a_microsecond(tmp_path: Pa
             assert TIMER_SLACK_NS in values and values <= {default, TIMER_SLACK_NS}, (name, seen)
         else:
             assert values == {default}, (name, seen)
+    lines = [m.message for _, m in messages(rep.out) if isinstance(m, FoxgloveLog)]
+    assert any("READY" in line for line in lines)  # the nodes' log lines are in the file
+    assert not [line for line in lines if "imported during the run" in line]
 
 
 def _fifo_allowed(priority: int) -> bool:
@@ -300,3 +309,4 @@ def test_rt_priority_out_of_place_is_a_usage_error(tmp_path, capsys, argv, says)
     assert cli.main(["run", str(ROOT_SOAK), "--ticks", "5", "--out", str(out), *argv]) == 2
     assert says in capsys.readouterr().err
     assert not out.exists()
+
