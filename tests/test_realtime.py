@@ -309,4 +309,3 @@ def test_rt_priority_out_of_place_is_a_usage_error(tmp_path, capsys, argv, says)
     assert cli.main(["run", str(ROOT_SOAK), "--ticks", "5", "--out", str(out), *argv]) == 2
     assert says in capsys.readouterr().err
     assert not out.exists()
-
