@@ -187,3 +187,33 @@ def test_quiet_simulate_prints_the_result_line_only(tmp_path, capsys) -> None:
     assert re.fullmatch(rf".*: 6 ticks, 3 loops, \d+ ms; recorded {re.escape(str(out))}", lines[0])
     assert cli.main(["simulate", scenario, "--ticks", "6"]) == 0
     assert len(capsys.readouterr().out.splitlines()) == 2 + 3  # result, heading, a row per loop
+
+
+def test_a_node_process_polled_from_two_threads_at_once_gives_both_its_exit_code(tmp_path):
+    """multiprocessing reads a forkserver child's exit code from a pipe on the first poll that
+    finds it readable: of two threads polling at once, one read the code and the other the
+    pipe's end, which it took for a dead forkserver (255). A test that watched the nodes from a
+    thread of its own so made the launcher report "process recorder failed (exit 0)" once.
+    Each child here exits 0 (``ncs --help``); two threads poll it as fast as they can."""
+    import threading
+
+    from ncs.launch.forkserver import NodeProcess
+
+    seen: list[int] = []
+    for i in range(20):
+        proc = NodeProcess("ncs.cli", ["--help"], log_path=tmp_path / f"{i}.log", env={})
+        go = threading.Barrier(2)
+
+        def poll(proc=proc, go=go) -> None:
+            go.wait()
+            while (code := proc.poll()) is None:
+                pass
+            seen.append(code)
+
+        threads = [threading.Thread(target=poll) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        assert proc.wait(0) == 0
+    assert seen == [0] * 40

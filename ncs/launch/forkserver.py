@@ -17,9 +17,11 @@ from __future__ import annotations
 import importlib
 import logging
 import multiprocessing
+import multiprocessing.connection
 import os
 import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import NoReturn
 
@@ -116,19 +118,25 @@ class NodeProcess:
         )
         self._p.start()
         self.pid = self._p.pid
+        # multiprocessing reads a forkserver child's exit code from a pipe on the first poll
+        # that finds it readable: of two threads polling at once, one reads the code and the
+        # other the pipe's end, which it takes for a dead forkserver (255). One at a time.
+        self._lock = threading.Lock()
 
     @property
     def returncode(self) -> int | None:
-        return self._p.exitcode
+        return self.poll()
 
     def poll(self) -> int | None:
-        return self._p.exitcode
+        with self._lock:
+            return self._p.exitcode
 
     def wait(self, timeout: float | None = None) -> int:
-        self._p.join(timeout)
-        if self._p.exitcode is None:
+        multiprocessing.connection.wait([self._p.sentinel], timeout)
+        code = self.poll()
+        if code is None:
             raise subprocess.TimeoutExpired(self.args, timeout or 0)
-        return self._p.exitcode
+        return code
 
 
 def start_early() -> None:
