@@ -539,6 +539,49 @@ def test_text_summary_starts_with_the_loops(sim_run, capsys):
     assert list(one["loops"]) == ["alg2-perturbed"]
 
 
+def test_the_nodes_warnings_and_errors_are_counted_and_quoted(sim_run, tmp_path, capsys):
+    """A node's log lines of WARNING and above (a real-time node that imported a module
+    inside a tick, a plant that stopped short of the run) reach nobody but the recording:
+    a run's node logs are removed when it succeeds. ``ncs inspect`` counts them and quotes
+    the first; INFO lines are not counted, and a run without any says nothing."""
+    from schemas.foxglove import Log as FoxgloveLog
+    from schemas.foxglove import LogLevel
+    from schemas.messages import encode
+
+    clean = run_json(capsys, str(sim_run))
+    assert clean["node_logs"] == {"warnings": 0, "errors": 0, "first": []}
+    with open(sim_run, "rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    out = tmp_path / "warned.mcap"
+    lines = [  # node, level, message, when (after the first message)
+        ("scheduler", LogLevel.INFO, "scheduler READY", 1),
+        ("scheduler", LogLevel.WARNING, "scheduler imported during the run: numpy.random", 2),
+        ("plant/alg1-nominal", LogLevel.ERROR, "plant/alg1-nominal: the recorder is gone", 3),
+    ]
+    with RecordingWriter(out, metadata=meta) as w:
+        first = None
+        for topic, schema, log_time, data in raw_messages(sim_run):
+            first = log_time if first is None else first
+            w.write(topic, schema, data, log_time_ns=log_time)
+        for node, level, text, dt in lines:
+            msg = FoxgloveLog(stamp_ns=first + dt, level=level, message=text, name=node)
+            w.write(
+                keys.topic(keys.log("sim", node)), "foxglove.Log", encode(msg),
+                log_time_ns=first + dt,
+            )  # fmt: skip
+    logs = run_json(capsys, str(out))["node_logs"]
+    assert (logs["warnings"], logs["errors"]) == (1, 1)
+    assert [(x["node"], x["level"], x["message"]) for x in logs["first"]] == [
+        (n, LogLevel(lv).name, text) for n, lv, text, _ in lines[1:]
+    ]
+    assert cli.main(["inspect", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "Node warnings: 1, errors: 1\n" in text
+    assert "  WARNING scheduler: scheduler imported during the run: numpy.random\n" in text
+    assert cli.main(["inspect", str(sim_run)]) == 0
+    assert "Node warnings" not in capsys.readouterr().out
+
+
 def test_a_mistyped_loop_gets_a_suggestion(sim_run, capsys):
     capsys.readouterr()
     assert cli.main(["inspect", str(sim_run), "--loop", "alg2-pertrubed"]) == 2

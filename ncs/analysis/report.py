@@ -29,6 +29,7 @@ from ncs.analysis.schema import (
     HopPercentiles,
     Hops,
     LoopReport,
+    NodeLogs,
     Percentiles,
     RecordingCheck,
     Report,
@@ -36,6 +37,7 @@ from ncs.analysis.schema import (
 )
 from schemas import keys
 from schemas.errors import PartialRecording
+from schemas.foxglove import LogLevel
 from schemas.messages import ChannelEventKind, ReplyKind
 
 log = logging.getLogger(__name__)
@@ -229,8 +231,31 @@ def summarize(run: RunData, *, window: tuple[int | None, int | None] | None = No
         "recording": recording_check(run.metadata, damaged=run.truncated),
         "topics": _topics(run, times["duration_s"]),
         "channel": _channel(run),
+        "node_logs": _node_logs(run),
         "loops": {name: loop_summary(run, lp, window) for name, lp in run.loops.items()},
     }
+
+
+NODE_LINES = 10  # the node log lines of WARNING and above a report quotes
+
+
+def _node_logs(run: RunData) -> NodeLogs:
+    bad = [r for r in run.logs if r[2] >= LogLevel.WARNING]
+    return {
+        "warnings": sum(1 for r in bad if r[2] == LogLevel.WARNING),
+        "errors": sum(1 for r in bad if r[2] > LogLevel.WARNING),
+        "first": [
+            {"node": node, "level": _level_name(level), "wall_ns": stamp, "message": text}
+            for node, stamp, level, text, _ in bad[:NODE_LINES]
+        ],
+    }
+
+
+def _level_name(level: int) -> str:
+    try:
+        return LogLevel(level).name
+    except ValueError:
+        return str(level)
 
 
 class _Times(TypedDict):

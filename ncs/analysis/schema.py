@@ -159,6 +159,21 @@ class LoopReport(TypedDict):
     hops_ms: Hops | None  # real time only: the tool's own part of a grant's lateness
 
 
+class NodeLine(TypedDict):
+    node: str
+    level: str  # "WARNING", "ERROR" or "FATAL"
+    wall_ns: int  # when the node logged it
+    message: str
+
+
+class NodeLogs(TypedDict):
+    """The nodes' log lines of level WARNING and above (a run that went well has none)."""
+
+    warnings: int
+    errors: int  # ERROR and FATAL
+    first: list[NodeLine]  # the first NODE_LINES of them, in time order
+
+
 class Report(TypedDict):
     format: str  # FORMAT
     file: FileReport
@@ -192,4 +207,5 @@ class Report(TypedDict):
     recording: RecordingCheck
     topics: dict[str, TopicReport]
     channel: ChannelReport
+    node_logs: NodeLogs
     loops: dict[str, LoopReport]

@@ -132,11 +132,30 @@ def format_text(report: Report, *, topics: bool = False, loop: str | None = None
         lines += _loop_table(report)
     ch = report["channel"]
     events = ", ".join(f"{k.lower()} {v}" for k, v in ch["events"].items() if v) or "none"
-    lines += ["", f"Channel events: {events}", ""]
+    lines += ["", f"Channel events: {events}", *_node_lines(report), ""]
     lines += _pairs(_file_head(report, topics))
     if topics:
         lines += ["", *_topic_table(report)]
     return "\n".join(lines)
+
+
+def _node_lines(report: Report) -> list[str]:
+    """The nodes' warnings and errors, if any: how many, and the first of them."""
+    logs = report.get("node_logs")
+    if not logs or not logs["warnings"] + logs["errors"]:
+        return []
+    shown = logs["first"]
+    total = logs["warnings"] + logs["errors"]
+    more = f"; the first {len(shown)}" if total > len(shown) else ""
+    head = f"Node warnings: {logs['warnings']}, errors: {logs['errors']}{more}"
+    return [head] + [
+        f"  {line['level']} {line['node']}: {_clip(line['message'], 200)}" for line in shown
+    ]
+
+
+def _clip(text: str, width: int) -> str:
+    text = " ".join(text.split())
+    return text if len(text) <= width else text[: width - 3] + "..."
 
 
 def _pairs(rows: list[tuple[str, str]]) -> list[str]:
