@@ -37,6 +37,9 @@ RAW_KEEP_BYTES = 4096  # of each rejected message, at most this much is kept raw
 RAW_BUDGET_BYTES = 8 << 20  # and of all of them together (then they are only counted)
 
 
+_LogPb = m.proto_class(Log)
+
+
 class Recorder:
     """Writes record batches into the MCAP file and keeps the counts per node and key."""
 
@@ -51,6 +54,7 @@ class Recorder:
         self.next_seq: dict[str, int] = {}
         self.gaps: dict[str, list[str]] = defaultdict(list)  # node -> lost batch numbers
         self.invalid = 0
+        self.warnings = 0  # the nodes' log lines of WARNING and above
         self.finals: dict[str, NodeStatus] = {}
         self.first: dict[str, NodeStatus] = {}  # node -> its first status (READY: its loops)
         self.stop: RunStop | None = None
@@ -104,6 +108,13 @@ class Recorder:
             self._channel_log(data, log_ns)
         elif schema in ("ncs.v1.NodeStatus", "ncs.v1.RunStop"):
             self._control(key, schema, data)
+        elif schema == LOG_SCHEMA:
+            try:
+                level = _LogPb.FromString(data).level
+            except Exception:  # noqa: BLE001 - checked where it was received: never here
+                level = LogLevel.UNKNOWN
+            if level >= LogLevel.WARNING:
+                self.warnings += 1
 
     def _channel_log(self, data: bytes, log_ns: int) -> None:
         """A channel event again as a foxglove.Log line on ``/log/channel`` (Foxglove's Log

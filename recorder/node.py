@@ -157,6 +157,7 @@ class RecorderRun:
         self.node.status(
             NodeState.DONE if complete else NodeState.FAILED,
             f"{total} messages recorded; count check {'ok' if complete else 'FAILED'}"
+            + (f"; {_warned(rec.warnings)}" if rec.warnings else "")
             + (f"; {_cannot_write(self.out, error)}" if error else ""),
         )
         self.node.finished = True  # that was the final status: no other after the close
@@ -212,6 +213,12 @@ def serve(
     if failed is not None:
         raise RunError(_cannot_write(out, failed))
     return run.exit_code(missing, no_final)
+
+
+def _warned(n: int) -> str:
+    if n == 1:
+        return "1 node warning or error (ncs inspect quotes it)"
+    return f"{n} node warnings or errors (ncs inspect quotes them)"
 
 
 def _cannot_write(out: Path, exc: OSError) -> str:

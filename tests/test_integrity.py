@@ -35,7 +35,8 @@ from schemas.validate import RunContext, decode_for, loop_hosts
 
 RR = ROOT / "scenarios" / "round-robin.toml"
 RUN = "r20261216000000-abcdef"
-CTX = RunContext.of(sc.with_settings(sc.load(RR), {"run.ticks": 60}), run_id=RUN)
+SCEN = sc.with_settings(sc.load(RR), {"run.ticks": 60})
+CTX = RunContext.of(SCEN, run_id=RUN)
 RECEIVED = [  # every key a node of the run receives on
     keys.advance(RUN, "loop-a"),
     keys.measurement(RUN, "loop-b"),
@@ -109,6 +110,26 @@ def test_a_batch_goes_to_one_process_the_hosts_its_tokens_show() -> None:
     }
     foreign = loop_hosts(CTX, {"plant/bench-rig", "plant/loop-a", "plant/loop-b"}, "plant")
     assert foreign["loop-a"] == "plant/loop-a" and foreign["loop-b"] == "plant/loop-b"
+
+
+def test_the_recorder_counts_the_nodes_warnings_and_errors(tmp_path) -> None:
+    """Its final status says how many WARNING-and-above lines the nodes recorded (ncs run
+    prints it: the node logs of a run that succeeded are removed); INFO lines do not count,
+    nor does a channel event, which it also writes as a log line."""
+    from recorder.core import Recorder
+    from recording.simtime import LogClock
+    from recording.writer import RecordingWriter
+    from schemas.foxglove import Log, LogLevel
+
+    with RecordingWriter(tmp_path / "w.mcap", metadata={}) as writer:
+        rec = Recorder(writer, CTX, tuple(CTX.loops), LogClock.of(SCEN.run, 0))
+        for node, level in (("plant/loop-a", LogLevel.INFO), ("scheduler", LogLevel.WARNING),
+                            ("controller/loop-b", LogLevel.ERROR)):  # fmt: skip
+            line = Log(stamp_ns=1, level=level, message="x", name=node)
+            rec.write(keys.log(RUN, node), m.encode(line), 1, 1, node)
+        ev = m.ChannelEvent(t=0, stamp_ns=1, loop=0, kind=m.ChannelEventKind.DROP, detail="x")
+        rec.write(keys.channel_event(RUN), m.encode(ev), 1, 1, "scheduler")
+    assert rec.warnings == 2
 
 
 def test_two_messages_for_a_process_of_one_loop_go_on_their_own_keys() -> None:
