@@ -33,6 +33,7 @@ next grant starts it.
 from __future__ import annotations
 
 import copy
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,8 @@ from dynamics.models import compile_model
 from dynamics.numeric import NumericFunction
 from schemas.messages import SolveStatus
 from schemas.scenario import LoopSpec
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,7 +117,11 @@ class Policy:
         g = NumericFunction(self.model.g)
         x = np.asarray(x0, dtype=float)
         for t in range(grants):
-            twin.on_grant(t, x)
+            try:
+                twin.on_grant(t, x)
+            except Exception as exc:  # noqa: BLE001 - a state the run may never reach
+                log.warning("%s: priming stopped at t=%d: %s", self.loop.name, t, exc)
+                return
             tail = twin._tail(t)
             u = tail[0] if tail is not None else np.zeros(self.loop.m)
             x = g.first(x, u, float(t))

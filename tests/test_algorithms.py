@@ -684,3 +684,24 @@ def test_a_primed_controller_replies_bit_for_bit_as_an_unprimed_one(scenario, bu
     assert len(primed) == len(short.loops)
     if builds:
         assert sum(primed) > 0, primed  # loops of one model share their faces
+
+
+def test_priming_that_fails_stops_with_a_warning_and_changes_nothing(caplog):
+    """The nominal run of priming visits states the run may never reach; a decision that
+    raises there stops the priming with a warning instead of the controller, and the policy
+    is as built: no block, no plan."""
+    from controller_node.algorithms import Algorithm1
+
+    class FailsLater(Algorithm1):
+        def on_grant(self, t, x, *, deadline_ns=None):
+            if t >= 3:
+                raise FloatingPointError("a state the run never reaches")
+            return super().on_grant(t, x, deadline_ns=deadline_ns)
+
+    loop = sc.loads(CUBIC.format(alg=1)).loops[0]
+    policy = FailsLater(loop)
+    with caplog.at_level("WARNING"):
+        policy.prime(np.asarray(loop.x0), 2 * loop.M)
+    assert "c1: priming stopped at t=3: a state the run never reaches" in caplog.text
+    assert policy.t_block is None and policy.plan is None
+    assert policy.on_grant(0, np.asarray(loop.x0)).status == SolveStatus.OPTIMAL
