@@ -86,6 +86,7 @@ RUNTIMES = {
     "net: (handover: app), app: (worker_threads: 1))",
 }
 LOWLATENCY_JSON5 = "{transport: {unicast: {lowlatency: true, qos: {enabled: false}}}}\n"
+NOQOS_JSON5 = "{transport: {unicast: {qos: {enabled: false}}}}\n"
 SPINNER = ["nice", "-n", "19", "sh", "-c", "while :; do :; done"]
 
 
@@ -96,6 +97,7 @@ class Variant:
     spin_us: tuple[float, float] = (0.0, 0.0)  # (ping, echo)
     runtime: str = ""
     lowlatency: bool = False
+    noqos: bool = False  # QoS off alone (one priority queue per link), the transport as it is
     unixsock: bool = False
     spinners: bool = False
     modes: tuple[str, ...] = ("b2b", "paced")
@@ -153,6 +155,7 @@ def ab(base: Variant, args: argparse.Namespace) -> list[Variant]:
     out.append(replace(base, name=f"{base.name}+lowlatency", lowlatency=True))
     if not base.runtime:
         out.append(replace(base, name=f"{base.name}+lowlatency+rt", lowlatency=True, runtime=both))
+        out.append(replace(base, name=f"{base.name}+noqos+rt", noqos=True, runtime=both))
     out += [
         replace(base, name=f"{base.name}+unixsock", unixsock=True),
         replace(base, name=f"{base.name}+spinners", spinners=True, modes=("paced",)),
@@ -233,9 +236,9 @@ def _endpoints(v: Variant, tmp: Path, n: int) -> tuple[list[str], list[str]]:
         path = tmp / "credentials" / "credentials.json"
         creds = path if path.exists() else Credentials.create(path.parent).path
         extra += ["--credentials", str(creds)]
-    if v.lowlatency:
-        conf = tmp / "lowlatency.json5"
-        conf.write_text(LOWLATENCY_JSON5)
+    if v.lowlatency or v.noqos:
+        conf = tmp / ("lowlatency.json5" if v.lowlatency else "noqos.json5")
+        conf.write_text(LOWLATENCY_JSON5 if v.lowlatency else NOQOS_JSON5)
         extra += ["--zenoh-config", str(conf)]
     return ["--listen", ping_ep, *extra], ["--connect", ping_ep, "--listen", echo_ep, *extra]
 
