@@ -30,6 +30,7 @@ token of a node it needs vanishes (killed, crashed, network gone).
 from __future__ import annotations
 
 import contextlib
+import gc
 import logging
 import os
 import sys
@@ -437,6 +438,12 @@ class Node:
         names = names or [self.node]
         if self.node not in names:  # a process hosting several loops: its own name too
             self.members.token(self.node)
+        if scenario.run.realtime:
+            # Collect now, before this node says it is ready, then keep what the start-up made
+            # out of every later collection: else the first collection of the middle
+            # generation during the run walks it all, inside a tick (the same tick every run)
+            gc.collect()
+            gc.freeze()
         self.members.join(scenario, names, timeout_s, self.check_stop, self._take)
         if scenario.run.realtime:  # what is imported from now on is imported inside a tick
             self._modules = set(sys.modules)
