@@ -42,7 +42,8 @@ log = logging.getLogger(__name__)
 STALL_S = 10.0  # after the RunStop: give up on nodes once no record has come this long
 LINGER_S = 0.5  # after the last final status: the acks' time to leave before the session ends
 LEAVING_POLL_S = 0.005  # then: how often it looks whether every node has left
-INTERRUPTED_GRACE_S = 1.0  # after SIGINT/SIGTERM: what has arrived, and then the file
+INTERRUPTED_GRACE_S = 1.0  # after SIGINT/SIGTERM: what arrives this long, then
+INTERRUPTED_DRAIN_S = 5.0  # what is still queued, this long at most (SIGKILL comes at 10 s)
 BACKLOG_BUDGET_BYTES = 512 << 20  # record batches received and not yet written
 FLUSH_EVERY_S = 1.0  # a killed recorder loses at most the last second
 TAP_READY_S = 600.0  # how long a tap may wait for its viewer before the run starts
@@ -101,9 +102,7 @@ class RecorderRun:
                 continue
             if item is not None:
                 last_item = time.monotonic()
-                who = rec.on_batch(*item)
-                if who is not None:
-                    self.ack(who)
+                self.take(item)
             now = time.monotonic()
             if now - last_flush >= FLUSH_EVERY_S:
                 self.writer.flush()
@@ -112,7 +111,24 @@ class RecorderRun:
                 ending_by = now + STALL_S
             quiet = now - last_item >= POLL_S
             if ending_by is not None and self.over(quiet, now, ending_by):
+                if self.interrupted:  # what has arrived, behind a backlog maybe
+                    self.drain(now + INTERRUPTED_DRAIN_S)
                 return
+
+    def take(self, item: tuple[str, bytes]) -> None:
+        who = self.rec.on_batch(*item)
+        if who is not None:
+            self.ack(who)
+
+    def drain(self, until: float) -> None:
+        """Write what has arrived, without waiting for more, until ``until``: a flood of
+        garbage ahead of the records (every item is checked and kept raw) must not cost
+        the records behind it, nor keep the file open for ever."""
+        while time.monotonic() < until:
+            item = self.node.next(0.0, interruptible=False)
+            if item is None:
+                return
+            self.take(item)
 
     def over(self, quiet: bool, now: float, ending_by: float) -> bool:
         """Once the run is over: whether the recording is done. It waits for the final status
